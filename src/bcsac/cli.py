@@ -1,0 +1,249 @@
+"""The ``bcsac`` command line. It parses arguments and delegates; the work lives in the stages."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from bcsac import __version__, config
+
+app = typer.Typer(
+    name="bcsac",
+    help=(
+        "Driving logs -> segments -> expert actions -> difficulty buckets -> BC-SAC policies.\n\n"
+        "Start with:  bcsac synth logs/ --logs 8   then   bcsac ingest logs/ --out ds/   "
+        "then   bcsac info ds/"
+    ),
+    no_args_is_help=True,
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+)
+console = Console(stderr=True)
+out_console = Console()
+
+ConfigOpt = Annotated[
+    Path | None, typer.Option("--config", help="TOML file; its [ingest] / [synth] table sets fields.")
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override one config field, e.g. --set max_agents=32 (repeatable)."),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
+
+
+@app.callback()
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug details.")] = False,
+    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.WARNING,
+        format="%(message)s",
+        handlers=[RichHandler(console=console, show_path=False)],
+    )
+    if version:
+        out_console.print(f"bcsac {__version__}")
+        raise typer.Exit()
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    console.print(f"[red]error:[/red] {message}")
+    return typer.Exit(code)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Argument(help="Folder to write the logs into (created).")],
+    logs: Annotated[int, typer.Option("--logs", help="Number of logs.")] = 8,
+    minutes: Annotated[float, typer.Option("--minutes", help="Length of each log.")] = 1.0,
+    fmt: Annotated[str, typer.Option("--format", help="mcap or parquet.")] = "mcap",
+    seed: Annotated[int, typer.Option("--seed", help="Same seed, same logs.")] = 0,
+    rate_hz: Annotated[float, typer.Option("--rate-hz", help="Native rate of the logs.")] = 10.0,
+    hazards: Annotated[
+        float | None, typer.Option("--hazard-rate", help="Designed hazards per minute.")
+    ] = None,
+    cfg_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+) -> None:
+    """Generate synthetic driving logs (roads, lights, traffic, rare hazards) in bcsac's formats.
+
+    Example:  bcsac synth logs/ --logs 8 --minutes 1 --format parquet --seed 3
+    """
+    from bcsac.synth import SynthConfig
+    from bcsac.synth.corpus import write_corpus
+
+    cfg = config.load(SynthConfig, cfg_file, "synth")
+    extra = {"num_logs": logs, "minutes": minutes, "seed": seed, "rate_hz": rate_hz}
+    if hazards is not None:
+        extra["hazard_rate_per_min"] = hazards
+    cfg = config.replace_from(cfg, [f"{k}={v}" for k, v in extra.items()] + (overrides or []))
+    with _progress() as progress:
+        task = progress.add_task("synth", total=cfg.num_logs)
+        files = write_corpus(out, cfg, fmt, lambda done, total: progress.update(task, completed=done))
+    console.print(f"wrote {len(files)} file(s) for {cfg.num_logs} log(s) under {out}")
+
+
+@app.command()
+def ingest(
+    logs: Annotated[Path, typer.Argument(help="A log file or a folder tree of logs (any mix of formats).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to create.")],
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
+    engine: Annotated[str, typer.Option("--engine", help="local or ray.")] = "local",
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing dataset made differently.")
+    ] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 if any input is rejected.")] = False,
+    cfg_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Resample logs to 15 Hz, cut 10 s segments, split train/test by vehicle-day, write DS.
+
+    Formats are detected per file: bcsac MCAP, bcsac long Parquet, Argoverse 2 scenarios.
+    Bad inputs are listed with a reason and skipped. A killed run resumes; a rerun is a no-op.
+
+    Example:  bcsac ingest logs/ --out ds/ --workers 2
+    """
+    from bcsac.ingest import IngestConfig
+    from bcsac.ingest import ingest as run_ingest
+
+    if not logs.exists():
+        raise _fail(f"{logs} does not exist")
+    try:
+        cfg = config.replace_from(config.load(IngestConfig, cfg_file, "ingest"), overrides)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise _fail(str(exc)) from exc
+    with _progress() as progress:
+        task = progress.add_task("ingest", total=None)
+
+        def on_progress(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=max(total, 1))
+
+        try:
+            report = run_ingest(
+                logs, out, cfg, workers=workers, engine=engine, overwrite=overwrite,
+                on_progress=on_progress,
+            )
+        except (FileExistsError, ValueError) as exc:
+            raise _fail(str(exc)) from exc
+    m = report.manifest
+    summary = {
+        "out": report.out,
+        "up_to_date": report.up_to_date,
+        "resumed_shards": report.resumed_shards,
+        "segments": {s: v["segments"] for s, v in m["splits"].items()},
+        "logs_read": m.get("logs_read", 0),
+        "rejects": m.get("rejects", []),
+    }
+    if as_json:
+        out_console.print_json(json.dumps(summary))
+    else:
+        _print_ingest_summary(summary)
+    if strict and summary["rejects"]:
+        raise typer.Exit(1)
+
+
+def _print_ingest_summary(summary: dict[str, Any]) -> None:
+    if summary["up_to_date"]:
+        console.print(f"{summary['out']} is up to date; nothing to do.")
+    table = Table(title=f"ingest -> {summary['out']}")
+    table.add_column("split")
+    table.add_column("segments", justify="right")
+    for split, n in summary["segments"].items():
+        table.add_row(split, str(n))
+    table.add_row("logs read", str(summary["logs_read"]))
+    table.add_row("rejected inputs", str(len(summary["rejects"])))
+    out_console.print(table)
+    _print_rejects(summary["rejects"])
+
+
+def _print_rejects(rejects: list[dict[str, str]]) -> None:
+    if not rejects:
+        return
+    table = Table(title="rejected inputs", title_style="yellow")
+    table.add_column("input")
+    table.add_column("reason")
+    for r in rejects:
+        table.add_row(r["path"], r["reason"])
+    out_console.print(table)
+
+
+@app.command()
+def info(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Counts, durations, agents, tables and rejects of a dataset.
+
+    Example:  bcsac info ds/ --json
+    """
+    from bcsac.datasets.inspect import dataset_info
+
+    try:
+        data = dataset_info(ds)
+    except FileNotFoundError as exc:
+        raise _fail(str(exc)) from exc
+    if as_json:
+        out_console.print_json(json.dumps(data))
+        return
+    table = Table(title=f"dataset {ds}  (bcsac {data['bcsac_version']}, config {data['config_hash']})")
+    for col in ("split", "segments", "hours", "logs", "vehicle-days", "agents mean", "agents max"):
+        table.add_column(col, justify="right" if col != "split" else "left")
+    for split, s in data["splits"].items():
+        table.add_row(split, str(s["segments"]), f"{s['hours']:.3f}", str(s["logs"]),
+                      str(s["vehicle_days"]), f"{s['agents_mean']:.1f}", str(s["agents_max"]))
+    out_console.print(table)
+    tables = Table(title="tables (rows)")
+    tables.add_column("table")
+    tables.add_column("train", justify="right")
+    tables.add_column("test", justify="right")
+    for name, rows in data["tables"].items():
+        tables.add_row(name, str(rows.get("train", 0)), str(rows.get("test", 0)))
+    out_console.print(tables)
+    out_console.print(f"sources: {data['sources']}   rejected inputs: {len(data['rejects'])}")
+    _print_rejects(data["rejects"])
+
+
+@app.command()
+def validate(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Check schemas, checksums, NaNs at valid steps, ego validity and split leakage. Exit 1 on problems.
+
+    Example:  bcsac validate ds/
+    """
+    from bcsac.datasets.inspect import validate_dataset
+
+    try:
+        problems = validate_dataset(ds)
+    except FileNotFoundError as exc:
+        raise _fail(str(exc)) from exc
+    if as_json:
+        out_console.print_json(json.dumps({"ok": not problems, "problems": problems}))
+    elif problems:
+        for p in problems:
+            out_console.print(f"[red]✗[/red] {p}")
+    else:
+        out_console.print(f"[green]✓[/green] {ds} is valid")
+    if problems:
+        raise typer.Exit(1)

@@ -1,0 +1,101 @@
+"""Typed configuration: frozen dataclasses, loadable from TOML, overridable, hashed into manifests.
+
+Every config class is a frozen dataclass whose fields each carry a docstring (the attribute
+docstring right below the field). :func:`load` reads a TOML table into one, :func:`replace_from`
+applies ``key=value`` overrides (as the CLI's ``--set`` gives them), and :func:`config_hash` is the
+stable hash that every manifest records.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import hashlib
+import inspect
+import json
+import sys
+from pathlib import Path
+from typing import Any, TypeVar
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+C = TypeVar("C")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain-JSON view of a (possibly nested) config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=list))
+
+
+def config_hash(cfg: Any) -> str:
+    """SHA-256 (first 16 hex digits) of the canonical JSON of ``cfg``; stable across runs."""
+    text = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _coerce(cls: type, name: str, value: Any) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        known = ", ".join(sorted(fields))
+        raise KeyError(f"{cls.__name__} has no field {name!r}; known fields: {known}")
+    current_default = fields[name].default
+    if isinstance(value, str) and not isinstance(current_default, str):
+        try:
+            value = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            pass
+    if isinstance(current_default, float) and isinstance(value, int):
+        value = float(value)
+    if isinstance(current_default, tuple) and isinstance(value, list):
+        value = tuple(value)
+    return value
+
+
+def from_mapping(cls: type[C], data: dict[str, Any]) -> C:
+    """Build ``cls`` from a mapping, checking names and coercing simple types."""
+    kwargs = {k: _coerce(cls, k, v) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def load(cls: type[C], path: Path | None, table: str | None = None) -> C:
+    """Read ``cls`` from a TOML file (optionally one ``[table]`` of it); defaults when ``path`` is None."""
+    if path is None:
+        return cls()
+    data = tomllib.loads(Path(path).read_text())
+    if table is not None:
+        data = data.get(table, {})
+    return from_mapping(cls, data)
+
+
+def replace_from(cfg: C, overrides: list[str] | None) -> C:
+    """Apply ``["field=value", ...]`` overrides to a config dataclass."""
+    if not overrides:
+        return cfg
+    changes: dict[str, Any] = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form field=value")
+        key, value = item.split("=", 1)
+        changes[key.strip()] = _coerce(type(cfg), key.strip(), value.strip())
+    return dataclasses.replace(cfg, **changes)  # type: ignore[type-var]
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstring of each field of a config dataclass (for ``--help`` and docs)."""
+    source = inspect.getsource(cls)
+    tree = ast.parse(source.lstrip() if source[0].isspace() else source)
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for prev, node in zip(body, body[1:]):
+        if (
+            isinstance(prev, ast.AnnAssign)
+            and isinstance(prev.target, ast.Name)
+            and isinstance(node, ast.Expr)
+            and isinstance(node.value, ast.Constant)
+            and isinstance(node.value.value, str)
+        ):
+            docs[prev.target.id] = inspect.cleandoc(node.value.value)
+    return docs

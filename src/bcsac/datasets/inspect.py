@@ -1,0 +1,130 @@
+"""``bcsac info`` and ``bcsac validate``: what a dataset holds, and whether it is sound."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from bcsac.datasets.io import read_manifest, schema_version, sha256_file
+from bcsac.schema import DATASET_TABLES
+
+SPLITS = ("train", "test")
+
+
+def dataset_info(ds: Path | str) -> dict[str, Any]:
+    """Counts, durations, agents and rejects of a dataset, as a JSON-ready dict."""
+    ds = Path(ds)
+    manifest = read_manifest(ds)
+    cfg = manifest["stages"]["ingest"]["config"]
+    seg_s = (int(cfg["num_steps"]) - 1) / float(cfg["rate_hz"])
+    splits: dict[str, Any] = {}
+    for split in SPLITS:
+        files = [ds / f["path"] for f in manifest["tables"]["segments"]["files"] if f["split"] == split]
+        cols = ["log_id", "vehicle_id", "day", "num_agents"]
+        seg = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]) if files else None
+        n = seg.num_rows if seg is not None else 0
+        agents = seg["num_agents"].to_numpy() - 1 if seg is not None else np.zeros(0)
+        pairs = set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist())) if seg else set()
+        splits[split] = {
+            "segments": n,
+            "logs": len(set(seg["log_id"].to_pylist())) if seg is not None else 0,
+            "vehicle_days": len(pairs),
+            "hours": round(n * seg_s / 3600.0, 4),
+            "agents_mean": round(float(agents.mean()), 2) if n else 0.0,
+            "agents_max": int(agents.max()) if n else 0,
+        }
+    return {
+        "path": str(ds),
+        "bcsac_version": manifest.get("bcsac_version"),
+        "config_hash": manifest.get("config_hash"),
+        "segment_seconds": seg_s,
+        "splits": splits,
+        "tables": {k: v["rows"] for k, v in manifest["tables"].items()},
+        "sources": len(manifest.get("sources", [])),
+        "rejects": manifest.get("rejects", []),
+        "quality": manifest.get("quality", {}),
+    }
+
+
+def _check_files(ds: Path, manifest: dict[str, Any]) -> list[str]:
+    problems = []
+    for name, entry in manifest["tables"].items():
+        expected = DATASET_TABLES.get(name)
+        for f in entry["files"]:
+            path = ds / f["path"]
+            if not path.is_file():
+                problems.append(f"{f['path']}: listed in the manifest but missing")
+                continue
+            if sha256_file(path) != f["sha256"]:
+                problems.append(f"{f['path']}: checksum differs from the manifest")
+            schema = pq.read_schema(path)
+            if expected is not None and not schema.remove_metadata().equals(expected.remove_metadata()):
+                problems.append(f"{f['path']}: schema differs from the {name} table schema")
+            if schema_version(schema) != entry["schema_version"]:
+                problems.append(f"{f['path']}: schema version {schema_version(schema)} != manifest")
+            if pq.read_metadata(path).num_rows != f["rows"]:
+                problems.append(f"{f['path']}: row count differs from the manifest")
+    return problems
+
+
+def _nan_where_valid(table: pa.Table, columns: list[str], valid: str | None) -> int:
+    bad = 0
+    mask = pc.list_flatten(table[valid]).to_numpy(zero_copy_only=False) if valid else None
+    for col in columns:
+        v = pc.list_flatten(table[col]).to_numpy(zero_copy_only=False).astype(np.float64)
+        bad += int((~np.isfinite(v) & (mask if mask is not None else True)).sum())
+    return bad
+
+
+def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
+    problems = []
+    n_t = int(manifest["stages"]["ingest"]["config"]["num_steps"])
+    owner: dict[tuple[str, str], str] = {}
+    for split in SPLITS:
+        read = _reader(ds, manifest, split)
+        agents = read("agents")
+        nan = _nan_where_valid(agents, ["x_m", "y_m", "heading_rad", "vx_mps", "vy_mps"], "valid")
+        if nan:
+            problems.append(f"split={split}: {nan} NaN/inf agent values at valid steps")
+        lengths = pc.list_value_length(agents["valid"]).to_numpy()
+        if lengths.size and (lengths != n_t).any():
+            problems.append(f"split={split}: agent rows without {n_t} steps")
+        ego = agents.filter(pc.equal(agents["agent_index"], 0))
+        ego_valid = pc.list_flatten(ego["valid"]).to_numpy(zero_copy_only=False)
+        if not ego_valid.all():
+            problems.append(f"split={split}: ego invalid at {(~ego_valid).sum()} step(s)")
+        seg = read("segments")
+        if _nan_where_valid(seg, ["route_x_m", "route_y_m"], None):
+            problems.append(f"split={split}: NaN/inf in routes")
+        if _nan_where_valid(read("map"), ["x_m", "y_m"], None):
+            problems.append(f"split={split}: NaN/inf in map polylines")
+        for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist())):
+            if owner.setdefault(vd, split) != split:
+                problems.append(f"vehicle-day {vd[0]} {vd[1]} is in both splits")
+    return problems
+
+
+def _reader(ds: Path, manifest: dict[str, Any], split: str) -> Callable[[str], pa.Table]:
+    def read(table: str) -> pa.Table:
+        files = [ds / f["path"] for f in manifest["tables"][table]["files"] if f["split"] == split]
+        if not files:
+            return DATASET_TABLES[table].empty_table()
+        return pa.concat_tables([pq.read_table(f) for f in files])
+
+    return read
+
+
+def validate_dataset(ds: Path | str) -> list[str]:
+    """Every problem found (empty when sound): schemas, checksums, NaNs, split leakage."""
+    ds = Path(ds)
+    manifest = read_manifest(ds)
+    problems = _check_files(ds, manifest)
+    if not problems:
+        problems += _check_content(ds, manifest)
+    return problems

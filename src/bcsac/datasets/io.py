@@ -1,0 +1,102 @@
+"""File-level IO of a dataset folder: part files, checksums, atomic publishing, the manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+"""Version of the dataset folder layout (manifest + table folders)."""
+
+
+def sha256_file(path: Path, chunk_bytes: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file's bytes, read in bounded chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(chunk_bytes):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def part_dir(root: Path, table: str, split: str) -> Path:
+    """``root/<table>/split=<split>``."""
+    return root / table / f"split={split}"
+
+
+def write_parts(
+    table: pa.Table, directory: Path, prefix: str, max_rows_per_file: int
+) -> list[dict[str, Any]]:
+    """Write ``table`` as zstd Parquet files ``<prefix>-NNN.parquet`` of at most ``max_rows_per_file``.
+
+    Returns one record per file: path (relative to ``directory``'s dataset root is set by the
+    caller), rows, bytes, sha256. Writes nothing for an empty table.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    records = []
+    for k, start in enumerate(range(0, table.num_rows, max_rows_per_file)):
+        path = directory / f"{prefix}-{k:03d}.parquet"
+        chunk = table.slice(start, max_rows_per_file)
+        pq.write_table(
+            chunk,
+            path,
+            compression="zstd",
+            compression_level=1,
+            row_group_size=max_rows_per_file,
+            write_statistics=["segment_id"] if "segment_id" in table.column_names else False,
+        )
+        records.append(
+            {"path": str(path), "rows": chunk.num_rows, "bytes": path.stat().st_size,
+             "sha256": sha256_file(path)}
+        )
+    return records
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and an atomic rename."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+def read_manifest(ds: Path) -> dict[str, Any]:
+    """Parse ``ds/manifest.json``; raises FileNotFoundError with a clear message if absent."""
+    path = Path(ds) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{ds} is not a bcsac dataset: {MANIFEST} not found")
+    data: dict[str, Any] = json.loads(path.read_text())
+    return data
+
+
+def publish_dir(staging: Path, target: Path) -> None:
+    """Move a finished ``staging`` folder to ``target``, replacing any old one atomically enough.
+
+    The old folder (if any) is renamed aside first, the new one renamed in, then the old removed,
+    so ``target`` is always either the complete old or the complete new dataset.
+    """
+    old = None
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(target, old)
+    os.replace(staging, target)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def schema_text(schema: pa.Schema) -> str:
+    """Human-readable Arrow schema without the metadata block, for the manifest."""
+    return str(schema.remove_metadata())
+
+
+def schema_version(schema: pa.Schema) -> int:
+    """The ``bcsac.schema_version`` in a table schema's metadata."""
+    meta = schema.metadata or {}
+    return int(meta.get(b"bcsac.schema_version", b"0"))

@@ -1,0 +1,231 @@
+"""Per-segment map content: polylines clipped around the ego path, traffic lights, and the route."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from bcsac.geometry import arc_length, wrap_angle
+from bcsac.schema import LightState, MapFeatureType, RawLights, RawMap
+
+
+@dataclass(frozen=True)
+class Polylines:
+    """``R`` polylines in CSR layout, each tagged with its segment and source feature."""
+
+    segment: np.ndarray
+    """(R,) int64: segment index of each polyline."""
+    feature: np.ndarray
+    """(R,) int64: row of the source feature in the log's RawMap (-1 for routes)."""
+    offsets: np.ndarray
+    """(R+1,) int64: CSR offsets into ``points_xy``."""
+    points_xy: np.ndarray
+    """(P, 2) float64."""
+
+
+def _near_path_pairs(
+    points_xy: np.ndarray, paths_xy: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """All (segment, point) pairs with the point within ``radius_m`` of that segment's path.
+
+    paths_xy: (S, T, 2). Coarse ball queries around path samples spaced ``radius_m / 2`` apart, then
+    an exact nearest-path-point check in one KD-tree whose third axis separates segments.
+    """
+    n_seg, n_t, _ = paths_xy.shape
+    spacing = max(radius_m / 2.0, 1.0)
+    s = arc_length(paths_xy)
+    take = np.zeros((n_seg, n_t), dtype=bool)
+    take[:, [0, -1]] = True
+    bucket = np.floor(s / spacing)
+    take[:, 1:] |= bucket[:, 1:] != bucket[:, :-1]
+    seg_of, t_of = np.nonzero(take)
+    tree = cKDTree(points_xy)
+    hits = tree.query_ball_point(paths_xy[seg_of, t_of], r=radius_m + spacing / 2.0)
+    lens = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+    point = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits] + [np.zeros(0, np.int64)])
+    key = np.unique(np.repeat(seg_of, lens) * points_xy.shape[0] + point)
+    seg, point = key // points_xy.shape[0], key % points_xy.shape[0]
+    sep = 10.0 * (radius_m + float(np.ptp(paths_xy)) + 1.0)
+    path_tree = cKDTree(
+        np.column_stack([paths_xy.reshape(-1, 2), np.repeat(np.arange(n_seg) * sep, n_t)])
+    )
+    dist, _ = path_tree.query(np.column_stack([points_xy[point], seg * sep]), k=1)
+    ok = dist <= radius_m
+    return seg[ok], point[ok]
+
+
+def clip_map(raw: RawMap, paths_xy: np.ndarray, radius_m: float) -> Polylines:
+    """Clip every map polyline to ``radius_m`` around each segment's ego path (S, T, 2).
+
+    A polyline that leaves and re-enters the disc is split; one vertex past each cut is kept so
+    that clipped polylines still reach the boundary.
+    """
+    n_points = raw.points_xy.shape[0]
+    if n_points == 0 or paths_xy.shape[0] == 0:
+        return _empty_polylines()
+    feature_of_point = np.repeat(np.arange(raw.n_features), np.diff(raw.offsets))
+    seg, point = _near_path_pairs(raw.points_xy, paths_xy, radius_m)
+    # keep one neighbour on each side inside the same feature
+    nb = np.concatenate([point - 1, point, point + 1])
+    nb_seg = np.tile(seg, 3)
+    inside = (nb >= 0) & (nb < n_points)
+    nb, nb_seg = nb[inside], nb_seg[inside]
+    same = feature_of_point[nb] == feature_of_point[np.clip(np.tile(point, 3)[inside], 0, None)]
+    key = np.unique(nb_seg[same] * n_points + nb[same])
+    seg, point = key // n_points, key % n_points
+    feat = feature_of_point[point]
+    brk = np.ones(point.shape[0], dtype=bool)
+    brk[1:] = (seg[1:] != seg[:-1]) | (point[1:] != point[:-1] + 1) | (feat[1:] != feat[:-1])
+    run = np.cumsum(brk) - 1
+    run_len = np.bincount(run)
+    keep_run = run_len >= 2
+    keep = keep_run[run]
+    first = np.flatnonzero(brk)[keep_run]
+    offsets = np.concatenate([[0], np.cumsum(run_len[keep_run])]).astype(np.int64)
+    return Polylines(
+        segment=seg[first],
+        feature=feat[first].astype(np.int64),
+        offsets=offsets,
+        points_xy=raw.points_xy[point[keep]],
+    )
+
+
+def _empty_polylines() -> Polylines:
+    return Polylines(
+        segment=np.zeros(0, np.int64),
+        feature=np.zeros(0, np.int64),
+        offsets=np.zeros(1, np.int64),
+        points_xy=np.zeros((0, 2)),
+    )
+
+
+def segment_lights(
+    raw: RawLights,
+    paths_xy: np.ndarray,
+    step_time_ns: np.ndarray,
+    radius_m: float,
+    max_age_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Light states per segment step, held from the latest observation at most ``max_age_s`` old.
+
+    paths_xy (S, T, 2), step_time_ns (S, T) -> (segment (R,), light (R,), state (R, T) int8).
+    """
+    n_seg, n_t = step_time_ns.shape
+    n_lights = raw.light_id.shape[0]
+    if n_lights == 0 or n_seg == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, n_t), np.int8)
+    d = np.linalg.norm(paths_xy[:, :, None, :] - raw.light_xy[None, None, :, :], axis=-1)
+    seg, light = np.nonzero(d.min(axis=1) <= radius_m)
+    order = np.lexsort((raw.time_ns, raw.light_index))
+    obs_light, obs_time = raw.light_index[order], raw.time_ns[order]
+    span = int(max(obs_time.max(), step_time_ns.max()) - min(obs_time.min(), step_time_ns.min())) + 1
+    base = min(int(obs_time.min()), int(step_time_ns.min()))
+    key_obs = obs_light.astype(np.int64) * span + (obs_time - base)
+    q_time = step_time_ns[seg]
+    q_key = light[:, None].astype(np.int64) * span + (q_time - base)
+    idx = np.searchsorted(key_obs, q_key, side="right") - 1
+    idx_c = np.clip(idx, 0, None)
+    fresh = (
+        (idx >= 0)
+        & (obs_light[idx_c] == light[:, None])
+        & (q_time - obs_time[idx_c] <= max_age_s * 1e9)
+    )
+    state = np.where(fresh, raw.state[order][idx_c], LightState.UNKNOWN).astype(np.int8)
+    return seg.astype(np.int64), light.astype(np.int64), state
+
+
+def build_routes(
+    raw: RawMap, paths_xy: np.ndarray, heading_rad: np.ndarray, extension_m: float
+) -> Polylines:
+    """Route per segment: the ego path (S, T, 2) extended ``extension_m`` along lanes.
+
+    The extension starts on the lane vertex nearest to the ego's last position whose direction is
+    within 45 degrees of the ego's last heading (S,), and follows first successors.
+    """
+    n_seg, n_t, _ = paths_xy.shape
+    lanes = _lane_index(raw)
+    start = _route_start_vertices(raw, lanes, paths_xy[:, -1], heading_rad)
+    id_to_row = {int(v): i for i, v in enumerate(raw.feature_id)}
+    ext = [_extend_along_lanes(raw, lanes, int(start[s]), paths_xy[s, -1], id_to_row, extension_m)
+           for s in range(n_seg)]
+    lens = np.array([n_t + e.shape[0] for e in ext], dtype=np.int64)
+    pieces = [np.concatenate([paths_xy[s], ext[s]]) for s in range(n_seg)]
+    points = np.concatenate(pieces) if pieces else np.zeros((0, 2))
+    return Polylines(
+        segment=np.arange(n_seg, dtype=np.int64),
+        feature=np.full(n_seg, -1, np.int64),
+        offsets=np.concatenate([[0], np.cumsum(lens)]).astype(np.int64),
+        points_xy=points,
+    )
+
+
+def _lane_index(raw: RawMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices of lane centerlines: (point ids (L,), direction (L,) rad, feature (L,))."""
+    feature_of_point = np.repeat(np.arange(raw.n_features), np.diff(raw.offsets))
+    is_lane = raw.feature_type[feature_of_point] == MapFeatureType.LANE_CENTERLINE
+    pts = raw.points_xy
+    nxt = np.minimum(np.arange(pts.shape[0]) + 1, pts.shape[0] - 1)
+    last = np.zeros(pts.shape[0], dtype=bool)
+    last[raw.offsets[1:] - 1] = True
+    prv = np.maximum(np.arange(pts.shape[0]) - 1, 0)
+    a = np.where(last, prv, np.arange(pts.shape[0]))
+    b = np.where(last, np.arange(pts.shape[0]), nxt)
+    direction = np.arctan2(pts[b, 1] - pts[a, 1], pts[b, 0] - pts[a, 0])
+    ids = np.flatnonzero(is_lane)
+    return ids, direction[ids], feature_of_point[ids]
+
+
+def _route_start_vertices(
+    raw: RawMap,
+    lanes: tuple[np.ndarray, np.ndarray, np.ndarray],
+    end_xy: np.ndarray,
+    heading_rad: np.ndarray,
+    max_dist_m: float = 10.0,
+    k: int = 16,
+) -> np.ndarray:
+    """(S,) index into the lane vertex list of each route's start, -1 where no lane fits."""
+    ids, direction, _ = lanes
+    n = end_xy.shape[0]
+    if ids.size == 0 or n == 0:
+        return np.full(n, -1, dtype=np.int64)
+    k = min(k, ids.size)
+    dist, idx = cKDTree(raw.points_xy[ids]).query(end_xy, k=k)
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k)
+    aligned = np.abs(wrap_angle(direction[idx] - heading_rad[:, None])) < np.pi / 4
+    dist = np.where(aligned & (dist <= max_dist_m), dist, np.inf)
+    best = np.argmin(dist, axis=1)
+    found = np.isfinite(dist[np.arange(n), best])
+    return np.where(found, idx[np.arange(n), best], -1)
+
+
+def _extend_along_lanes(
+    raw: RawMap,
+    lanes: tuple[np.ndarray, np.ndarray, np.ndarray],
+    start: int,
+    end_xy: np.ndarray,
+    id_to_row: dict[int, int],
+    extension_m: float,
+) -> np.ndarray:
+    """(E, 2) points continuing from lane vertex ``start`` along its lane and first successors."""
+    ids, _, feature = lanes
+    if start < 0 or extension_m <= 0:
+        return np.zeros((0, 2))
+    f = int(feature[start])
+    chunks = [raw.points_xy[ids[start] + 1 : raw.offsets[f + 1]]]
+    total = float(arc_length(np.concatenate([[end_xy], chunks[0]]))[-1]) if chunks[0].size else 0.0
+    for _ in range(32):
+        if total >= extension_m:
+            break
+        succ = raw.successor_ids[raw.successor_offsets[f] : raw.successor_offsets[f + 1]]
+        nxt = [id_to_row[int(s)] for s in succ if int(s) in id_to_row]
+        if not nxt:
+            break
+        f = nxt[0]
+        pts = raw.points_xy[raw.offsets[f] : raw.offsets[f + 1]]
+        chunks.append(pts)
+        total += float(arc_length(pts)[-1])
+    ext = np.concatenate(chunks)
+    s = arc_length(np.concatenate([[end_xy], ext]))[1:]
+    return ext[s <= extension_m]

@@ -1,0 +1,339 @@
+"""``bcsac ingest``: discover logs, segment them shard by shard, publish a dataset folder.
+
+IO lives at the two ends: :func:`process_shard` reads one shard's inputs and writes its part files;
+:func:`ingest` plans shards, runs them through the stage runner and publishes the folder. The work in
+between is :func:`bcsac.ingest.tables.segment_log`, a pure function.
+
+A run writes into ``<DS>.partial`` next to the target and renames it into place when every shard is
+done. Each finished shard leaves a marker there, so a killed run resumes where it stopped; a rerun on
+the same inputs and config finds the published dataset up to date and does nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+import bcsac
+from bcsac.config import config_hash, to_dict
+from bcsac.datasets.io import (
+    FORMAT_VERSION,
+    MANIFEST,
+    part_dir,
+    publish_dir,
+    read_manifest,
+    schema_text,
+    schema_version,
+    sha256_file,
+    write_json_atomic,
+    write_parts,
+)
+from bcsac.ingest.config import IngestConfig
+from bcsac.ingest.errors import Reject, RejectedInput
+from bcsac.ingest.formats import InputUnit, discover, read_unit
+from bcsac.ingest.tables import segment_log
+from bcsac.ingest.validate import validate_raw_log
+from bcsac.runner import map_shards
+from bcsac.schema import DATASET_TABLES
+
+log = logging.getLogger(__name__)
+SPLITS = ("train", "test")
+
+
+@dataclass(frozen=True)
+class Shard:
+    """A group of input units processed together by one worker."""
+
+    index: int
+    units: tuple[InputUnit, ...]
+
+    @property
+    def size_bytes(self) -> int:
+        return sum(u.size_bytes for u in self.units)
+
+
+@dataclass(frozen=True)
+class ShardResult:
+    """What one shard produced; also stored as its resume marker."""
+
+    index: int
+    key: str
+    files: list[dict[str, Any]]
+    rejects: list[dict[str, str]]
+    sources: list[dict[str, Any]]
+    segments: dict[str, int]
+    logs: int
+    resumed: bool = False
+
+
+@dataclass(frozen=True)
+class IngestReport:
+    """Summary of a finished ingest."""
+
+    out: str
+    up_to_date: bool
+    manifest: dict[str, Any] = field(default_factory=dict)
+    resumed_shards: int = 0
+
+
+def plan_shards(units: list[InputUnit], target_bytes: int) -> list[Shard]:
+    """Group units, in order, into shards of about ``target_bytes`` (at least one unit each)."""
+    shards: list[Shard] = []
+    group: list[InputUnit] = []
+    size = 0
+    for unit in units:
+        if group and size + unit.size_bytes > target_bytes:
+            shards.append(Shard(len(shards), tuple(group)))
+            group, size = [], 0
+        group.append(unit)
+        size += unit.size_bytes
+    if group:
+        shards.append(Shard(len(shards), tuple(group)))
+    return shards
+
+
+def shard_key(shard: Shard, cfg_hash: str) -> str:
+    """Identity of a shard's work: its files (path, size, mtime) and the config hash."""
+    h = hashlib.sha256(cfg_hash.encode())
+    for unit in shard.units:
+        for p in unit.paths:
+            st = Path(p).stat()
+            h.update(f"{p}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def _rel(path: str | Path, root: Path) -> str:
+    p = Path(path)
+    try:
+        return p.relative_to(root).as_posix() if root.is_dir() else p.name
+    except ValueError:
+        return p.as_posix()
+
+
+def _segment_unit(
+    unit: InputUnit, root: Path, cfg: IngestConfig
+) -> tuple[list[tuple[str, dict[str, pa.Table]]], list[dict[str, str]], int]:
+    """Read, validate and segment one unit -> ([(split, tables)], rejects, logs read)."""
+    rel = _rel(unit.paths[0], root)
+    try:
+        raws = read_unit(unit)
+    except RejectedInput as exc:
+        return [], [{"path": rel, "reason": exc.reason}], 0
+    except Exception as exc:  # never let one bad input crash the stage
+        log.debug("reading %s failed:\n%s", rel, traceback.format_exc())
+        return [], [{"path": rel, "reason": f"unreadable: {type(exc).__name__}: {exc}"}], 0
+    out, rejects = [], []
+    for raw in raws:
+        where = f"{rel}#{raw.log_id}" if len(raws) > 1 else rel
+        try:
+            validate_raw_log(raw, cfg)
+            segs = segment_log(raw, cfg)
+        except RejectedInput as exc:
+            rejects.append({"path": where, "reason": exc.reason})
+            continue
+        except Exception as exc:
+            log.debug("segmenting %s failed:\n%s", where, traceback.format_exc())
+            rejects.append({"path": where, "reason": f"internal error: {type(exc).__name__}: {exc}"})
+            continue
+        if segs.num_segments == 0:
+            reason = f"no {cfg.duration_s:.0f} s window with the ego valid at every step"
+            rejects.append({"path": where, "reason": reason})
+            continue
+        out.append((segs.split, segs.tables))
+    return out, rejects, len(raws)
+
+
+def process_shard(
+    shard: Shard, *, root: Path, staging: Path, cfg: IngestConfig, cfg_hash: str
+) -> ShardResult:
+    """Segment every unit of a shard and write its part files into ``staging`` (the worker job)."""
+    marker = staging / "_shards" / f"{shard.index:05d}.json"
+    key = shard_key(shard, cfg_hash)
+    if marker.is_file():
+        data = json.loads(marker.read_text())
+        if data.get("key") == key:
+            return ShardResult(**{**data, "resumed": True})
+    prefix = f"part-{shard.index:05d}"
+    for table in DATASET_TABLES:
+        for split in SPLITS:
+            for stale in part_dir(staging, table, split).glob(f"{prefix}-*.parquet"):
+                stale.unlink()
+    per_split: dict[str, dict[str, list[pa.Table]]] = {s: {t: [] for t in DATASET_TABLES} for s in SPLITS}
+    rejects: list[dict[str, str]] = []
+    n_logs = 0
+    for unit in shard.units:
+        parts, unit_rejects, n = _segment_unit(unit, root, cfg)
+        rejects += unit_rejects
+        n_logs += n
+        for split, tables in parts:
+            for name, table in tables.items():
+                per_split[split][name].append(table)
+    files, counts = _write_shard(per_split, staging, prefix, cfg.max_rows_per_file)
+    sources = [
+        {"path": _rel(p, root), "format": u.format, "bytes": Path(p).stat().st_size,
+         "sha256": sha256_file(Path(p))}
+        for u in shard.units for p in u.paths
+    ]
+    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs)
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(marker, {k: v for k, v in result.__dict__.items() if k != "resumed"})
+    return result
+
+
+def _write_shard(
+    per_split: dict[str, dict[str, list[pa.Table]]], staging: Path, prefix: str, max_rows: int
+) -> tuple[list[dict[str, Any]], dict[str, int]]:
+    files: list[dict[str, Any]] = []
+    counts = {}
+    for split, tables in per_split.items():
+        for name, schema in DATASET_TABLES.items():
+            if not tables[name]:
+                continue
+            table = pa.concat_tables(tables[name]).replace_schema_metadata(schema.metadata)
+            for rec in write_parts(table, part_dir(staging, name, split), prefix, max_rows):
+                rec["path"] = Path(rec["path"]).relative_to(staging).as_posix()
+                files.append({"table": name, "split": split, **rec})
+        counts[split] = sum(t.num_rows for t in tables["segments"])
+    return files, counts
+
+
+ProgressFn = Callable[[int, int], None]
+
+
+def ingest(
+    root: Path,
+    out: Path,
+    cfg: IngestConfig | None = None,
+    *,
+    workers: int = 1,
+    engine: str = "local",
+    overwrite: bool = False,
+    on_progress: ProgressFn | None = None,
+) -> IngestReport:
+    """Ingest every log under ``root`` into the dataset folder ``out``.
+
+    ``on_progress(done_bytes, total_bytes)`` is called as shards finish.
+    """
+    cfg = cfg or IngestConfig()
+    root, out = Path(root).resolve(), Path(out)
+    units, found_rejects = discover(root)
+    cfg_hash = config_hash(cfg)
+    if (out / MANIFEST).is_file():
+        manifest = read_manifest(out)
+        if _up_to_date(manifest, units, found_rejects, root, cfg_hash):
+            log.info("%s is up to date with %s; nothing to do", out, root)
+            return IngestReport(str(out), True, manifest)
+    if out.exists() and not overwrite:
+        raise FileExistsError(
+            f"{out} already exists and was made from other inputs or another config; "
+            "pass --overwrite to replace it"
+        )
+    staging = _prepare_staging(out, root, cfg_hash)
+    shards = plan_shards(units, cfg.shard_target_bytes)
+    total = sum(s.size_bytes for s in shards)
+    done = [0]
+
+    def _done(i: int, _: ShardResult) -> None:
+        done[0] += shards[i].size_bytes
+        if on_progress is not None:
+            on_progress(done[0], total)
+
+    if on_progress is not None:
+        on_progress(0, total)
+    job = partial(process_shard, root=root, staging=staging, cfg=cfg, cfg_hash=cfg_hash)
+    results = map_shards(job, shards, workers=workers, engine=engine, on_done=_done)
+    manifest = build_manifest(cfg, cfg_hash, results, [r.__dict__ for r in found_rejects])
+    shutil.rmtree(staging / "_shards", ignore_errors=True)
+    (staging / "_staging.json").unlink(missing_ok=True)
+    write_json_atomic(staging / MANIFEST, manifest)
+    publish_dir(staging, out)
+    return IngestReport(str(out), False, manifest, sum(r.resumed for r in results))
+
+
+def _prepare_staging(out: Path, root: Path, cfg_hash: str) -> Path:
+    """The ``<out>.partial`` folder, kept for resume if it was made by the same config and root."""
+    staging = out.with_name(out.name + ".partial")
+    stamp = {"config_hash": cfg_hash, "root": str(root)}
+    stamp_path = staging / "_staging.json"
+    if staging.exists():
+        same = stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp
+        if not same:
+            shutil.rmtree(staging)
+        else:
+            log.info("resuming the interrupted run in %s", staging)
+    staging.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(stamp_path, stamp)
+    return staging
+
+
+def _up_to_date(
+    manifest: dict[str, Any],
+    units: list[InputUnit],
+    found_rejects: list[Reject],
+    root: Path,
+    cfg_hash: str,
+) -> bool:
+    if manifest.get("stages", {}).get("ingest", {}).get("config_hash") != cfg_hash:
+        return False
+    paths = sorted(_rel(p, root) for u in units for p in u.paths)
+    recorded = {s["path"]: s for s in manifest.get("sources", [])}
+    if sorted(recorded) != paths:
+        return False
+    if sorted(r.path for r in found_rejects) != sorted(
+        r["path"] for r in manifest.get("discovery_rejects", [])
+    ):
+        return False
+    for u in units:
+        for p in u.paths:
+            rec = recorded[_rel(p, root)]
+            if rec["bytes"] != Path(p).stat().st_size or rec["sha256"] != sha256_file(Path(p)):
+                return False
+    return True
+
+
+def build_manifest(
+    cfg: IngestConfig,
+    cfg_hash: str,
+    results: list[ShardResult],
+    found_rejects: list[dict[str, str]],
+) -> dict[str, Any]:
+    """The dataset manifest of a finished ingest (deterministic: no timestamps)."""
+    tables: dict[str, Any] = {}
+    for name, schema in DATASET_TABLES.items():
+        files = [
+            {k: f[k] for k in ("path", "split", "rows", "bytes", "sha256")}
+            for r in results for f in r.files if f["table"] == name
+        ]
+        rows = {s: sum(f["rows"] for f in files if f["split"] == s) for s in SPLITS}
+        tables[name] = {
+            "stage": "ingest",
+            "schema_version": schema_version(schema),
+            "schema": schema_text(schema),
+            "rows": rows,
+            "files": files,
+        }
+    rejects = found_rejects + [rej for r in results for rej in r.rejects]
+    return {
+        "format": "bcsac-dataset",
+        "format_version": FORMAT_VERSION,
+        "bcsac_version": bcsac.__version__,
+        "stages": {"ingest": {"config": to_dict(cfg), "config_hash": cfg_hash}},
+        "config": to_dict(cfg),
+        "config_hash": cfg_hash,
+        "splits": {s: {"segments": sum(r.segments.get(s, 0) for r in results)} for s in SPLITS},
+        "logs_read": sum(r.logs for r in results),
+        "tables": tables,
+        "sources": sorted((src for r in results for src in r.sources), key=lambda s: s["path"]),
+        "discovery_rejects": found_rejects,
+        "rejects": sorted(rejects, key=lambda r: r["path"]),
+    }
