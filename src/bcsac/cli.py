@@ -123,8 +123,8 @@ def ingest(
 
     Example:  bcsac ingest logs/ --out ds/ --workers 2
     """
-    from bcsac.ingest import IngestConfig
-    from bcsac.ingest import ingest as run_ingest
+    from bcsac.ingest.config import IngestConfig
+    from bcsac.ingest.pipeline import ingest as run_ingest
 
     if not logs.exists():
         raise _fail(f"{logs} does not exist")

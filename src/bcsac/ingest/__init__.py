@@ -1,6 +1,5 @@
-"""Stage 1: driving logs -> 10 s / 15 Hz segment datasets."""
+"""Stage 1: driving logs -> 10 s / 15 Hz segment datasets.
 
-from bcsac.ingest.config import IngestConfig
-from bcsac.ingest.pipeline import IngestReport, ingest
-
-__all__ = ["IngestConfig", "IngestReport", "ingest"]
+The entry point is :func:`bcsac.ingest.pipeline.ingest`; its configuration is
+:class:`bcsac.ingest.config.IngestConfig`.
+"""

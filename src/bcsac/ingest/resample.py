@@ -1,8 +1,10 @@
 """Resample every track of a log onto one regular time grid, vectorised over all tracks at once.
 
 The grid starts at the ego's first timestamp. Each track is sampled at the grid steps inside its own
-observed span; positions, unwrapped headings and velocities are interpolated linearly in time, and a
-step is dropped when its bracketing source samples are more than ``max_gap_s`` apart.
+observed span. Positions are interpolated with a cubic Hermite spline whose tangents are finite
+differences of the positions (Catmull-Rom on uneven times), so curved motion keeps millimetre
+accuracy between 10 Hz samples; unwrapped headings and velocities are interpolated linearly. A step
+is dropped when its bracketing source samples are more than ``max_gap_s`` apart.
 """
 
 from __future__ import annotations
@@ -53,20 +55,51 @@ def grid_offsets_ns(span_ns: int, rate_hz: float) -> np.ndarray:
     return np.round(np.arange(count) * dt_ns).astype(np.int64)
 
 
-def _finite_difference_velocity(
-    track: np.ndarray, time_s: np.ndarray, pos: np.ndarray
+def finite_difference_tangent(
+    track: np.ndarray, time_s: np.ndarray, pos: np.ndarray, max_gap_s: float = np.inf
 ) -> np.ndarray:
-    """(N,) velocity of sorted (track, time) observations by forward/backward differences."""
+    """(N,) d pos / dt of sorted (track, time) observations.
+
+    Central differences where both neighbours are in the same track and within ``max_gap_s``,
+    one-sided where only one is, 0 for an isolated observation.
+    """
     n = pos.shape[0]
-    fwd = np.full(n, np.nan)
+    step = np.full(max(n - 1, 0), np.nan)
     if n > 1:
-        same = track[1:] == track[:-1]
-        step = np.where(same, (pos[1:] - pos[:-1]) / np.maximum(time_s[1:] - time_s[:-1], 1e-9), np.nan)
-        fwd[:-1] = step
-        back = np.full(n, np.nan)
-        back[1:] = step
-        fwd = np.where(np.isnan(fwd), back, fwd)
-    return np.nan_to_num(fwd)
+        dt = time_s[1:] - time_s[:-1]
+        ok = (track[1:] == track[:-1]) & (dt > 0) & (dt <= max_gap_s)
+        step = np.where(ok, (pos[1:] - pos[:-1]) / np.where(dt > 0, dt, 1.0), np.nan)
+    back = np.concatenate([[np.nan], step])
+    fwd = np.concatenate([step, [np.nan]])
+    central = np.full(n, np.nan)
+    if n > 2:
+        span = time_s[2:] - time_s[:-2]
+        both = np.isfinite(back[1:-1]) & np.isfinite(fwd[1:-1])
+        central[1:-1] = np.where(both, (pos[2:] - pos[:-2]) / np.where(span > 0, span, 1.0), np.nan)
+    out = np.where(np.isfinite(central), central, np.where(np.isfinite(fwd), fwd, back))
+    return np.nan_to_num(out)
+
+
+def hermite(
+    p0: np.ndarray, p1: np.ndarray, m0: np.ndarray, m1: np.ndarray, h: np.ndarray, w: np.ndarray
+) -> np.ndarray:
+    """Cubic Hermite between p0 and p1 (tangents m0, m1, interval h s) at fraction w in [0, 1]."""
+    w2, w3 = w * w, w * w * w
+    return (
+        (2 * w3 - 3 * w2 + 1) * p0
+        + (w3 - 2 * w2 + w) * h * m0
+        + (-2 * w3 + 3 * w2) * p1
+        + (w3 - w2) * h * m1
+    )
+
+
+def interpolate_track(time_s: np.ndarray, pos: np.ndarray, query_s: np.ndarray) -> np.ndarray:
+    """The same spline as :func:`resample_tracks` for one track: (N,) samples -> (Q,) values."""
+    m = finite_difference_tangent(np.zeros(time_s.shape[0], np.int32), time_s, pos)
+    i0 = np.clip(np.searchsorted(time_s, query_s, side="right") - 1, 0, time_s.shape[0] - 2)
+    h = time_s[i0 + 1] - time_s[i0]
+    w = (query_s - time_s[i0]) / h
+    return hermite(pos[i0], pos[i0 + 1], m[i0], m[i0 + 1], h, w)
 
 
 def _queries(
@@ -109,20 +142,26 @@ def resample_tracks(tracks: RawTracks, rate_hz: float, max_gap_s: float) -> Resa
     y = tracks.y_m[order]
     vx = tracks.vx_mps[order]
     vy = tracks.vy_mps[order]
-    vx = np.where(np.isfinite(vx), vx, _finite_difference_velocity(trk, time_s, x))
-    vy = np.where(np.isfinite(vy), vy, _finite_difference_velocity(trk, time_s, y))
+    mx = finite_difference_tangent(trk, time_s, x, max_gap_s)
+    my = finite_difference_tangent(trk, time_s, y, max_gap_s)
+    vx = np.where(np.isfinite(vx), vx, mx)
+    vy = np.where(np.isfinite(vy), vy, my)
     head = unwrap_grouped(tracks.heading_rad[order], trk)
+    h_s = gap / 1e9
 
     def lerp(v: np.ndarray) -> np.ndarray:
         return (v[i0] + w * (v[i1] - v[i0]))[ok]
+
+    def spline(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+        return hermite(v[i0], v[i1], m[i0], m[i1], h_s, w)[ok]
 
     return Resampled(
         t_ref_ns=t_ref,
         grid_offset_ns=grid,
         track=trk[i0][ok].astype(np.int32),
         step=q_step[ok].astype(np.int64),
-        x_m=lerp(x),
-        y_m=lerp(y),
+        x_m=spline(x, mx),
+        y_m=spline(y, my),
         heading_rad=wrap_angle(lerp(head)),
         vx_mps=lerp(vx),
         vy_mps=lerp(vy),

@@ -71,16 +71,13 @@ def segment_log(log: RawLog, cfg: IngestConfig) -> LogSegments:
     seg_ids = np.array([f"{log.log_id}_{k:06d}" for k in win.start_step], dtype=object)
     paths = np.stack([ego["x_m"][win.steps], ego["y_m"][win.steps]], axis=-1)
     routes = build_routes(log.map, paths, ego["heading_rad"][win.steps[:, -1]], cfg.route_extension_m)
+    split = assign_split(log.vehicle_id, log.day, cfg.test_fraction, cfg.split_salt)
     tables = {
-        "segments": _segments_table(log, cfg, win, step_ns, seg_ids, agents, routes),
+        "segments": _segments_table(log, cfg, win, step_ns, seg_ids, agents, routes, split),
         "agents": _agents_table(log, agents, seg_ids),
         "map": _map_table(log, clip_map(log.map, paths, cfg.map_radius_m), seg_ids),
         "traffic_lights": _lights_table(log, paths, step_ns, seg_ids, cfg),
     }
-    split = assign_split(log.vehicle_id, log.day, cfg.test_fraction, cfg.split_salt)
-    tables["segments"] = tables["segments"].set_column(
-        4, "split", pa.array([split] * len(seg_ids), pa.string())
-    )
     return LogSegments(split=split, tables=tables)
 
 
@@ -92,9 +89,10 @@ def _segments_table(
     seg_ids: np.ndarray,
     agents: SegmentAgents,
     routes: Polylines,
+    split: str,
 ) -> pa.Table:
     n = len(seg_ids)
-    const = {"log_id": log.log_id, "vehicle_id": log.vehicle_id, "day": log.day, "split": ""}
+    const = {"log_id": log.log_id, "vehicle_id": log.vehicle_id, "day": log.day, "split": split}
     cols: dict[str, pa.Array] = {"segment_id": pa.array(seg_ids, pa.string())}
     cols.update({k: pa.array([v] * n, pa.string()) for k, v in const.items()})
     cols["source_format"] = pa.array([log.source_format] * n, pa.string())

@@ -73,7 +73,7 @@ def _split_by_time(time_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     """Stable time order of ``time_ns`` and [start, stop) bounds of each distinct time in it."""
     order = np.argsort(time_ns, kind="stable")
     times, starts = np.unique(time_ns[order], return_index=True)
-    stops = np.append(starts[1:], order.size)
+    stops = np.append(starts[1:], order.size)[: starts.size]
     return order, times, np.stack([starts, stops], axis=1)
 
 
@@ -119,6 +119,8 @@ def _light_messages(lights: RawLights) -> Iterator[tuple[str, int, bytes]]:
 
 
 def _map_message(raw_map: RawMap) -> bytes:
+    if raw_map.n_features == 0:
+        return _dumps({"features": []})
     xs = np.split(raw_map.points_xy[:, 0], raw_map.offsets[1:-1])
     ys = np.split(raw_map.points_xy[:, 1], raw_map.offsets[1:-1])
     succ = np.split(raw_map.successor_ids, raw_map.successor_offsets[1:-1])

@@ -11,7 +11,7 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import pyarrow as pa
@@ -224,7 +224,7 @@ def read_role_table(path: Path, role: str) -> pa.Table:
 # ---------------------------------------------------------------- decoding (pure)
 
 
-Column = pa.Array | pa.ChunkedArray
+Column: TypeAlias = pa.Array | pa.ChunkedArray
 
 
 def _floats(column: Column) -> np.ndarray:
@@ -249,6 +249,8 @@ def _lists(column: Column) -> tuple[np.ndarray, Column]:
 
 def _groups(log_id: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     """Distinct log ids in order of first appearance and the row indices (file order) of each."""
+    if log_id.size == 0:
+        return log_id, []
     ids, first, inverse = np.unique(log_id, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
     rank = np.empty(ids.size, np.int64)
@@ -275,7 +277,7 @@ def _check_forward(
 def _log_from_rows(table: pa.Table, rows: np.ndarray) -> RawLog:
     """The tracks part of one log from its rows (file order) of the tracks table."""
     t = table.take(pa.array(rows))
-    log_id = str(t["log_id"][0])
+    log_id = str(t["log_id"][0].as_py())
     is_ego = np.asarray(pc.fill_null(t["is_ego"], False).to_numpy(zero_copy_only=False), bool)
     track_id = _strings(t["track_id"])
     time_ns = _ints(t["timestamp_ns"], "tracks", "timestamp_ns")
@@ -291,8 +293,8 @@ def _log_from_rows(table: pa.Table, rows: np.ndarray) -> RawLog:
     )
     return RawLog(
         log_id=log_id,
-        vehicle_id=str(t["vehicle_id"][0]),
-        day=str(t["day"][0]),
+        vehicle_id=str(t["vehicle_id"][0].as_py()),
+        day=str(t["day"][0].as_py()),
         tracks=tracks,
         source_format=FORMAT,
     )

@@ -1,0 +1,150 @@
+"""End-to-end ingest on hand-built logs: rejects, atomic publish, resume, idempotence."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow.parquet as pq
+import pytest
+
+from bcsac.datasets import read_manifest
+from bcsac.datasets.inspect import validate_dataset
+from bcsac.ingest import pipeline
+from bcsac.ingest.config import IngestConfig
+from bcsac.ingest.formats import write_mcap, write_parquet
+from bcsac.ingest.pipeline import ingest
+from bcsac.schema import RawLog, RawTracks
+from tests.logs import make_log
+
+
+def _with_tracks(log: RawLog, **changes: np.ndarray) -> RawLog:
+    fields = {k: getattr(log.tracks, k) for k in log.tracks.__dataclass_fields__}
+    return dataclasses.replace(log, tracks=RawTracks(**{**fields, **changes}))
+
+
+def _select_obs(log: RawLog, keep: np.ndarray) -> RawLog:
+    t = log.tracks
+    per_obs = [k for k in t.__dataclass_fields__ if getattr(t, k).shape[:1] == (t.n_obs,)]
+    return _with_tracks(log, **{k: getattr(t, k)[keep] for k in per_obs})
+
+
+def _good(root: Path) -> None:
+    (root / "good").mkdir(parents=True)
+    write_mcap(make_log(log_id="good-mcap", vehicle_id="veh-1"), root / "good" / "a.mcap")
+    write_parquet([make_log(log_id="good-pq", vehicle_id="veh-2")], root / "good" / "b")
+
+
+def _bad_inputs(root: Path) -> dict[str, str]:
+    """Write every kind of bad input under root/bad; returns {relative path: expected reason part}."""
+    bad = root / "bad"
+    bad.mkdir(parents=True)
+    (bad / "empty.mcap").write_bytes(b"")
+    write_mcap(make_log(log_id="trunc"), bad / "truncated.mcap")
+    data = (bad / "truncated.mcap").read_bytes()
+    (bad / "truncated.mcap").write_bytes(data[: len(data) * 2 // 3])
+    _unknown_channel_mcap(bad / "camera.mcap")
+    write_parquet([make_log(log_id="nohead")], bad / "nohead")
+    table = pq.read_table(bad / "nohead.tracks.parquet").drop_columns(["heading"])
+    pq.write_table(table, bad / "nohead.tracks.parquet")
+    base = make_log(log_id="nan")
+    x = base.tracks.x_m.copy()
+    x[7] = np.nan
+    write_parquet([_with_tracks(base, x_m=x)], bad / "nan")
+    dup = make_log(log_id="dup")
+    write_parquet([_select_obs(dup, np.r_[np.arange(dup.tracks.n_obs), 3])], bad / "dup")
+    noego = make_log(log_id="noego")
+    write_parquet([_with_tracks(noego, is_ego=np.zeros(noego.tracks.n_tracks, bool))], bad / "noego")
+    write_parquet([make_log(log_id="short", duration_s=5.0)], bad / "short")
+    (bad / "notes.txt").write_text("not a log\n")
+    write_parquet([make_log(log_id="back")], bad / "back")
+    t = pq.read_table(bad / "back.tracks.parquet")
+    order = np.arange(t.num_rows)
+    order[[10, 20]] = order[[20, 10]]
+    pq.write_table(t.take(order), bad / "back.tracks.parquet")
+    return {
+        "bad/empty.mcap": "empty",
+        "bad/truncated.mcap": "truncated",
+        "bad/camera.mcap": "no bcsac ego channel",
+        "bad/nohead.tracks.parquet": "missing column",
+        "bad/nan.tracks.parquet": "NaN or infinite",
+        "bad/dup.tracks.parquet": "duplicate timestamps",
+        "bad/noego.tracks.parquet": "no ego",
+        "bad/short.tracks.parquet": "s long",
+        "bad/notes.txt": "not",
+        "bad/back.tracks.parquet": "backward",
+    }
+
+
+def _unknown_channel_mcap(path: Path) -> None:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="Image", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/camera/front", message_encoding="json", schema_id=sid)
+        for i in range(5):
+            w.add_message(cid, log_time=i, data=b"{}", publish_time=i)
+        w.finish()
+
+
+def test_every_bad_input_is_rejected_with_its_reason_and_the_rest_ingested(tmp_path: Path) -> None:
+    _good(tmp_path / "in")
+    expected = _bad_inputs(tmp_path / "in")
+    report = ingest(tmp_path / "in", tmp_path / "ds")
+    rejects = {r["path"]: r["reason"] for r in report.manifest["rejects"]}
+    for path, reason in expected.items():
+        assert path in rejects, f"{path} was not rejected; rejects: {rejects}"
+        assert reason.lower() in rejects[path].lower(), (path, rejects[path])
+    logs = set(pl.read_parquet(tmp_path / "ds" / "segments" / "**" / "*.parquet")["log_id"])
+    assert logs == {"good-mcap", "good-pq"}
+    assert validate_dataset(tmp_path / "ds") == []
+
+
+def test_rerun_is_a_noop_and_a_second_folder_is_byte_identical(tmp_path: Path) -> None:
+    _good(tmp_path / "in")
+    first = ingest(tmp_path / "in", tmp_path / "ds")
+    assert not first.up_to_date
+    again = ingest(tmp_path / "in", tmp_path / "ds")
+    assert again.up_to_date
+    ingest(tmp_path / "in", tmp_path / "ds2")
+    files = lambda ds: {f["path"]: f["sha256"] for f in read_manifest(ds)["tables"]["agents"]["files"]}  # noqa: E731
+    assert files(tmp_path / "ds") == files(tmp_path / "ds2")
+    assert (tmp_path / "ds" / "manifest.json").read_text() == (tmp_path / "ds2" / "manifest.json").read_text()
+
+
+def test_changed_config_needs_overwrite(tmp_path: Path) -> None:
+    _good(tmp_path / "in")
+    ingest(tmp_path / "in", tmp_path / "ds")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        ingest(tmp_path / "in", tmp_path / "ds", IngestConfig(max_agents=2))
+    report = ingest(tmp_path / "in", tmp_path / "ds", IngestConfig(max_agents=2), overwrite=True)
+    assert report.manifest["config"]["max_agents"] == 2
+
+
+def test_killed_run_leaves_no_dataset_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _good(tmp_path / "in")
+    cfg = IngestConfig(shard_target_bytes=1)  # one shard per unit
+    real = pipeline.segment_log
+    calls = {"n": 0}
+
+    def dies_on_second(log: RawLog, c: IngestConfig):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("killed")
+        return real(log, c)
+
+    monkeypatch.setattr(pipeline, "segment_log", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        ingest(tmp_path / "in", tmp_path / "ds", cfg)
+    assert not (tmp_path / "ds").exists()
+    assert (tmp_path / "ds.partial" / "_shards").is_dir()
+    monkeypatch.setattr(pipeline, "segment_log", real)
+    resumed = ingest(tmp_path / "in", tmp_path / "ds", cfg)
+    assert resumed.resumed_shards == 1
+    assert not (tmp_path / "ds.partial").exists()
+    fresh = ingest(tmp_path / "in", tmp_path / "fresh", cfg)
+    assert resumed.manifest["tables"] == fresh.manifest["tables"]
