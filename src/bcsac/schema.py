@@ -244,7 +244,6 @@ SEGMENTS_SCHEMA = pa.schema(
         pa.field("log_id", pa.string(), nullable=False),
         pa.field("vehicle_id", pa.string(), nullable=False),
         pa.field("day", pa.string(), nullable=False),
-        pa.field("split", pa.string(), nullable=False),
         pa.field("source_format", pa.string(), nullable=False),
         pa.field("t0_ns", pa.int64(), nullable=False),
         pa.field("dt_s", pa.float64(), nullable=False),
@@ -255,7 +254,10 @@ SEGMENTS_SCHEMA = pa.schema(
     ],
     metadata=_meta("segments", 1),
 )
-"""One row per segment. The route is the ego's logged path extended along lanes."""
+"""One row per segment. The route is the ego's logged path extended along lanes.
+
+There is no ``split`` column: the folder ``split=<name>`` holds it, so hive-partitioned readers
+(pyarrow datasets, polars, DuckDB) add it as a column without a clash."""
 
 AGENTS_SCHEMA = pa.schema(
     [

@@ -16,7 +16,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from bcsac.datasets.io import read_manifest
-from bcsac.schema import AgentType, LightState, MapFeatureType, enum_names
+from bcsac.schema import DATASET_TABLES, AgentType, LightState, MapFeatureType, enum_names
 
 
 @dataclass(frozen=True)
@@ -89,18 +89,11 @@ def read_table(ds: Path | str, table: str, split: str, columns: list[str] | None
     """One table of one split as an Arrow table (empty with the right schema when no files)."""
     files = split_files(Path(ds), table, split)
     if not files:
-        return pq.read_schema(next(iter(_any_file(Path(ds), table)))).empty_table()
+        schema = DATASET_TABLES[table]
+        if columns is not None:
+            schema = pa.schema([schema.field(c) for c in columns], metadata=schema.metadata)
+        return schema.empty_table()
     return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
-
-
-def _any_file(ds: Path, table: str) -> list[Path]:
-    files = [Path(ds) / f["path"] for f in read_manifest(ds)["tables"][table]["files"]]
-    if not files:
-        from bcsac.schema import DATASET_TABLES
-
-        tmp = DATASET_TABLES[table]
-        raise LookupError(f"table {table!r} has no rows in any split (schema: {tmp.names})")
-    return files
 
 
 def _codes(values: pa.ChunkedArray | pa.Array, names: list[str]) -> np.ndarray:

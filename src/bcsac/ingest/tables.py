@@ -73,7 +73,7 @@ def segment_log(log: RawLog, cfg: IngestConfig) -> LogSegments:
     routes = build_routes(log.map, paths, ego["heading_rad"][win.steps[:, -1]], cfg.route_extension_m)
     split = assign_split(log.vehicle_id, log.day, cfg.test_fraction, cfg.split_salt)
     tables = {
-        "segments": _segments_table(log, cfg, win, step_ns, seg_ids, agents, routes, split),
+        "segments": _segments_table(log, cfg, win, step_ns, seg_ids, agents, routes),
         "agents": _agents_table(log, agents, seg_ids),
         "map": _map_table(log, clip_map(log.map, paths, cfg.map_radius_m), seg_ids),
         "traffic_lights": _lights_table(log, paths, step_ns, seg_ids, cfg),
@@ -89,10 +89,9 @@ def _segments_table(
     seg_ids: np.ndarray,
     agents: SegmentAgents,
     routes: Polylines,
-    split: str,
 ) -> pa.Table:
     n = len(seg_ids)
-    const = {"log_id": log.log_id, "vehicle_id": log.vehicle_id, "day": log.day, "split": split}
+    const = {"log_id": log.log_id, "vehicle_id": log.vehicle_id, "day": log.day}
     cols: dict[str, pa.Array] = {"segment_id": pa.array(seg_ids, pa.string())}
     cols.update({k: pa.array([v] * n, pa.string()) for k, v in const.items()})
     cols["source_format"] = pa.array([log.source_format] * n, pa.string())
