@@ -63,7 +63,11 @@ def _check_files(ds: Path, manifest: dict[str, Any]) -> list[str]:
                 continue
             if sha256_file(path) != f["sha256"]:
                 problems.append(f"{f['path']}: checksum differs from the manifest")
-            schema = pq.read_schema(path)
+            try:
+                schema = pq.read_schema(path)
+            except (pa.ArrowException, OSError) as exc:
+                problems.append(f"{f['path']}: unreadable Parquet ({exc})")
+                continue
             if expected is not None and not schema.remove_metadata().equals(expected.remove_metadata()):
                 problems.append(f"{f['path']}: schema differs from the {name} table schema")
             if schema_version(schema) != entry["schema_version"]:

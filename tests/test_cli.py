@@ -1,0 +1,88 @@
+"""Every command through typer's CliRunner: exit codes, JSON output, error messages."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from bcsac.cli import app
+from bcsac.ingest.formats import write_mcap
+from tests.logs import make_log
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def logs_dir(tmp_path: Path) -> Path:
+    root = tmp_path / "logs"
+    root.mkdir()
+    for i in range(3):
+        write_mcap(make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=30.0), root / f"L{i}.mcap")
+    (root / "junk.bin").write_bytes(b"\x00\x01 not a log")
+    return root
+
+
+def test_help_lists_every_command() -> None:
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for cmd in ("synth", "ingest", "info", "validate"):
+        assert cmd in result.output
+
+
+def test_ingest_info_validate_json(logs_dir: Path, tmp_path: Path) -> None:
+    ds = tmp_path / "ds"
+    result = runner.invoke(app, ["ingest", str(logs_dir), "--out", str(ds), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert sum(summary["segments"].values()) == 9
+    assert [r["path"] for r in summary["rejects"]] == ["junk.bin"]
+    info = json.loads(runner.invoke(app, ["info", str(ds), "--json"]).stdout)
+    assert info["splits"]["train"]["segments"] + info["splits"]["test"]["segments"] == 9
+    assert info["rejects"][0]["path"] == "junk.bin"
+    check = runner.invoke(app, ["validate", str(ds), "--json"])
+    assert check.exit_code == 0 and json.loads(check.stdout)["ok"] is True
+    again = json.loads(runner.invoke(app, ["ingest", str(logs_dir), "--out", str(ds), "--json"]).stdout)
+    assert again["up_to_date"] is True
+
+
+def test_ingest_strict_exits_1_on_rejects(logs_dir: Path, tmp_path: Path) -> None:
+    result = runner.invoke(app, ["ingest", str(logs_dir), "--out", str(tmp_path / "ds"), "--strict"])
+    assert result.exit_code == 1
+    assert "junk.bin" in result.output
+
+
+def test_ingest_set_override_and_bad_field(logs_dir: Path, tmp_path: Path) -> None:
+    ok = runner.invoke(app, ["ingest", str(logs_dir), "-o", str(tmp_path / "a"), "--set", "max_agents=2"])
+    assert ok.exit_code == 0, ok.output
+    bad = runner.invoke(app, ["ingest", str(logs_dir), "-o", str(tmp_path / "b"), "--set", "nope=1"])
+    assert bad.exit_code == 2 and "no field 'nope'" in bad.output
+
+
+def test_ingest_config_file(logs_dir: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "bcsac.toml"
+    cfg.write_text("[ingest]\nmax_agents = 3\nstride_steps = 75\n")
+    ds = tmp_path / "ds"
+    result = runner.invoke(app, ["ingest", str(logs_dir), "-o", str(ds), "--config", str(cfg), "--json"])
+    assert result.exit_code == 0, result.output
+    assert sum(json.loads(result.stdout)["segments"].values()) == 3 * 5
+
+
+def test_missing_paths_give_clear_errors(tmp_path: Path) -> None:
+    r = runner.invoke(app, ["ingest", str(tmp_path / "nope"), "--out", str(tmp_path / "ds")])
+    assert r.exit_code == 2 and "does not exist" in r.output
+    r = runner.invoke(app, ["info", str(tmp_path)])
+    assert r.exit_code == 2 and "not a bcsac dataset" in r.output
+    r = runner.invoke(app, ["validate", str(tmp_path)])
+    assert r.exit_code == 2
+
+
+def test_validate_catches_a_corrupted_file(logs_dir: Path, tmp_path: Path) -> None:
+    ds = tmp_path / "ds"
+    runner.invoke(app, ["ingest", str(logs_dir), "--out", str(ds)])
+    part = next((ds / "agents").rglob("*.parquet"))
+    part.write_bytes(part.read_bytes()[:-20] + b"\x00" * 20)
+    result = runner.invoke(app, ["validate", str(ds)])
+    assert result.exit_code == 1 and "checksum" in result.output
