@@ -117,52 +117,68 @@ def _queries(
     return q_group, np.repeat(k_lo, counts) + within
 
 
-def resample_tracks(tracks: RawTracks, rate_hz: float, max_gap_s: float) -> Resampled:
-    """Resample all tracks onto the ego-anchored grid. Requires exactly one ego track."""
-    order = np.lexsort((tracks.time_ns, tracks.track_index))
-    trk = tracks.track_index[order]
-    ego_obs = tracks.is_ego[trk]
-    t_ref = int(tracks.time_ns[order][ego_obs].min())
-    t_end = int(tracks.time_ns[order][ego_obs].max())
-    time_rel = tracks.time_ns[order] - t_ref
-    grid = grid_offsets_ns(t_end - t_ref, rate_hz)
+def sorted_by_track_time(track: np.ndarray, time_ns: np.ndarray) -> bool:
+    """True when (N,) observations are already ordered by (track, time) (the readers' order)."""
+    if track.shape[0] < 2:
+        return True
+    dt, dk = np.diff(time_ns), np.diff(track)
+    return bool(((dk > 0) | ((dk == 0) & (dt > 0))).all())
+
+
+def _bracket(
+    trk: np.ndarray, time_rel: np.ndarray, grid: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Bracketing source samples of every fillable grid query.
+
+    Returns (i0, i1, w, h_s, step): left/right observation, fraction in [0, 1], interval in s, and
+    grid step, for the M queries that lie inside a track's span and not across a long gap.
+    """
     group = np.cumsum(group_starts(trk)) - 1
     q_group, q_step = _queries(trk, time_rel, grid)
-    span = int(time_rel.max() - time_rel.min()) + 1
-    key_obs = group * span + (time_rel - time_rel.min())
+    t_min = int(time_rel.min())
+    span = int(time_rel.max()) - t_min + 1
+    key_obs = group * span + (time_rel - t_min)
     q_time = grid[q_step]
-    i0 = np.searchsorted(key_obs, q_group * span + (q_time - time_rel.min()), side="right") - 1
+    i0 = np.searchsorted(key_obs, q_group * span + (q_time - t_min), side="right") - 1
     i1 = np.minimum(i0 + 1, trk.shape[0] - 1)
     exact = time_rel[i0] == q_time
     gap = (time_rel[i1] - time_rel[i0]).astype(np.float64)
     ok = exact | ((group[i1] == group[i0]) & (gap <= max_gap_s * 1e9) & (gap > 0))
-    w = np.where(exact, 0.0, (q_time - time_rel[i0]) / np.where(gap > 0, gap, 1.0))
+    i0, i1, exact, gap, q_time, q_step = i0[ok], i1[ok], exact[ok], gap[ok], q_time[ok], q_step[ok]
+    i1 = np.where(exact, i0, i1)
+    w = np.where(exact, 0.0, (q_time - time_rel[i0]) / np.where(exact, 1.0, gap))
+    return i0, i1, w, np.where(exact, 0.0, gap / 1e9), q_step
+
+
+def resample_tracks(tracks: RawTracks, rate_hz: float, max_gap_s: float) -> Resampled:
+    """Resample all tracks onto the ego-anchored grid. Requires exactly one ego track."""
+    if sorted_by_track_time(tracks.track_index, tracks.time_ns):
+        order = np.arange(tracks.n_obs)
+    else:
+        order = np.lexsort((tracks.time_ns, tracks.track_index))
+    trk = tracks.track_index[order]
+    time_ns = tracks.time_ns[order]
+    ego_time = time_ns[tracks.is_ego[trk]]
+    t_ref = int(ego_time.min())
+    time_rel = time_ns - t_ref
+    grid = grid_offsets_ns(int(ego_time.max()) - t_ref, rate_hz)
+    i0, i1, w, h_s, step = _bracket(trk, time_rel, grid, max_gap_s)
     time_s = time_rel / 1e9
-    x = tracks.x_m[order]
-    y = tracks.y_m[order]
-    vx = tracks.vx_mps[order]
-    vy = tracks.vy_mps[order]
-    mx = finite_difference_tangent(trk, time_s, x, max_gap_s)
-    my = finite_difference_tangent(trk, time_s, y, max_gap_s)
-    vx = np.where(np.isfinite(vx), vx, mx)
-    vy = np.where(np.isfinite(vy), vy, my)
-    head = unwrap_grouped(tracks.heading_rad[order], trk)
-    h_s = gap / 1e9
-
-    def lerp(v: np.ndarray) -> np.ndarray:
-        return (v[i0] + w * (v[i1] - v[i0]))[ok]
-
-    def spline(v: np.ndarray, m: np.ndarray) -> np.ndarray:
-        return hermite(v[i0], v[i1], m[i0], m[i1], h_s, w)[ok]
-
+    pos = np.stack([tracks.x_m[order], tracks.y_m[order]])
+    tangent = np.stack([finite_difference_tangent(trk, time_s, p, max_gap_s) for p in pos])
+    vel = np.stack([tracks.vx_mps[order], tracks.vy_mps[order]])
+    vel = np.where(np.isfinite(vel), vel, tangent)
+    lin = np.concatenate([unwrap_grouped(tracks.heading_rad[order], trk)[None], vel])
+    lin = lin[:, i0] + w * (lin[:, i1] - lin[:, i0])
+    xy = hermite(pos[:, i0], pos[:, i1], tangent[:, i0], tangent[:, i1], h_s, w)
     return Resampled(
         t_ref_ns=t_ref,
         grid_offset_ns=grid,
-        track=trk[i0][ok].astype(np.int32),
-        step=q_step[ok].astype(np.int64),
-        x_m=spline(x, mx),
-        y_m=spline(y, my),
-        heading_rad=wrap_angle(lerp(head)),
-        vx_mps=lerp(vx),
-        vy_mps=lerp(vy),
+        track=trk[i0].astype(np.int32),
+        step=step.astype(np.int64),
+        x_m=xy[0],
+        y_m=xy[1],
+        heading_rad=wrap_angle(lin[0]),
+        vx_mps=lin[1],
+        vy_mps=lin[2],
     )
