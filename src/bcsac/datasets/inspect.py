@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -86,42 +85,44 @@ def _nan_where_valid(table: pa.Table, columns: list[str], valid: str | None) -> 
     return bad
 
 
+def _files(ds: Path, manifest: dict[str, Any], table: str) -> list[tuple[str, Path]]:
+    return [(f["split"], ds / f["path"]) for f in manifest["tables"][table]["files"]]
+
+
+def _check_agents_file(path: Path, n_t: int) -> list[str]:
+    agents = pq.read_table(path)
+    problems = []
+    nan = _nan_where_valid(agents, ["x_m", "y_m", "heading_rad", "vx_mps", "vy_mps"], "valid")
+    if nan:
+        problems.append(f"{path.name}: {nan} NaN/inf agent values at valid steps")
+    lengths = pc.list_value_length(agents["valid"]).to_numpy()
+    if lengths.size and (lengths != n_t).any():
+        problems.append(f"{path.name}: agent rows without {n_t} steps")
+    ego = agents.filter(pc.equal(agents["agent_index"], 0))
+    ego_valid = pc.list_flatten(ego["valid"]).to_numpy(zero_copy_only=False)
+    if not ego_valid.all():
+        problems.append(f"{path.name}: ego invalid at {(~ego_valid).sum()} step(s)")
+    return problems
+
+
 def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
+    """File by file, so memory stays bounded by the largest part file."""
     problems = []
     n_t = int(manifest["stages"]["ingest"]["config"]["num_steps"])
+    for _, path in _files(ds, manifest, "agents"):
+        problems += _check_agents_file(path, n_t)
+    for _, path in _files(ds, manifest, "map"):
+        if _nan_where_valid(pq.read_table(path, columns=["x_m", "y_m"]), ["x_m", "y_m"], None):
+            problems.append(f"{path.name}: NaN/inf in map polylines")
     owner: dict[tuple[str, str], str] = {}
-    for split in SPLITS:
-        read = _reader(ds, manifest, split)
-        agents = read("agents")
-        nan = _nan_where_valid(agents, ["x_m", "y_m", "heading_rad", "vx_mps", "vy_mps"], "valid")
-        if nan:
-            problems.append(f"split={split}: {nan} NaN/inf agent values at valid steps")
-        lengths = pc.list_value_length(agents["valid"]).to_numpy()
-        if lengths.size and (lengths != n_t).any():
-            problems.append(f"split={split}: agent rows without {n_t} steps")
-        ego = agents.filter(pc.equal(agents["agent_index"], 0))
-        ego_valid = pc.list_flatten(ego["valid"]).to_numpy(zero_copy_only=False)
-        if not ego_valid.all():
-            problems.append(f"split={split}: ego invalid at {(~ego_valid).sum()} step(s)")
-        seg = read("segments")
+    for split, path in _files(ds, manifest, "segments"):
+        seg = pq.read_table(path, columns=["vehicle_id", "day", "route_x_m", "route_y_m"])
         if _nan_where_valid(seg, ["route_x_m", "route_y_m"], None):
-            problems.append(f"split={split}: NaN/inf in routes")
-        if _nan_where_valid(read("map"), ["x_m", "y_m"], None):
-            problems.append(f"split={split}: NaN/inf in map polylines")
+            problems.append(f"{path.name}: NaN/inf in routes")
         for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist())):
             if owner.setdefault(vd, split) != split:
                 problems.append(f"vehicle-day {vd[0]} {vd[1]} is in both splits")
     return problems
-
-
-def _reader(ds: Path, manifest: dict[str, Any], split: str) -> Callable[[str], pa.Table]:
-    def read(table: str) -> pa.Table:
-        files = [ds / f["path"] for f in manifest["tables"][table]["files"] if f["split"] == split]
-        if not files:
-            return DATASET_TABLES[table].empty_table()
-        return pa.concat_tables([pq.read_table(f) for f in files])
-
-    return read
 
 
 def validate_dataset(ds: Path | str) -> list[str]:

@@ -1,0 +1,54 @@
+"""Ingest of synthetic logs: format independence and rate independence."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from bcsac.datasets import load_segments, read_table
+from bcsac.ingest.pipeline import ingest
+from bcsac.schema import DATASET_TABLES
+from bcsac.synth import SynthConfig
+from bcsac.synth.corpus import write_corpus
+
+
+def _tables(ds: Path) -> dict[str, pa.Table]:
+    out = {}
+    for name in DATASET_TABLES:
+        for split in ("train", "test"):
+            t = read_table(ds, name, split)
+            sort = [("segment_id", "ascending")] + (
+                [("agent_index", "ascending")] if "agent_index" in t.column_names else []
+            )
+            out[f"{name}/{split}"] = t.drop_columns(["source_format"] if name == "segments" else []).sort_by(sort)
+    return out
+
+
+def test_mcap_and_parquet_renderings_give_identical_segments(tmp_path: Path) -> None:
+    cfg = SynthConfig(seed=5, num_logs=3, minutes=0.4)
+    write_corpus(tmp_path / "mcap", cfg, "mcap")
+    write_corpus(tmp_path / "parquet", cfg, "parquet")
+    a = ingest(tmp_path / "mcap", tmp_path / "ds_mcap")
+    b = ingest(tmp_path / "parquet", tmp_path / "ds_parquet")
+    assert a.manifest["rejects"] == [] and b.manifest["rejects"] == []
+    assert sum(s["segments"] for s in a.manifest["splits"].values()) >= 3
+    ta, tb = _tables(tmp_path / "ds_mcap"), _tables(tmp_path / "ds_parquet")
+    for key in ta:
+        assert ta[key].equals(tb[key]), key
+
+
+def test_10hz_and_20hz_renderings_agree_within_5cm(tmp_path: Path) -> None:
+    base = SynthConfig(seed=2, num_logs=2, minutes=0.4, position_noise_m=0.0, heading_noise_rad=0.0)
+    for rate in (10.0, 20.0):
+        write_corpus(tmp_path / f"r{rate:g}", SynthConfig(**{**base.__dict__, "rate_hz": rate}), "mcap")
+        ingest(tmp_path / f"r{rate:g}", tmp_path / f"ds{rate:g}")
+    for split in ("train", "test"):
+        s10 = load_segments(tmp_path / "ds10", split)
+        s20 = load_segments(tmp_path / "ds20", split)
+        assert s10.segment_id.tolist() == s20.segment_id.tolist()
+        if not s10.num_segments:
+            continue
+        err = np.hypot(s10.x_m[:, 0] - s20.x_m[:, 0], s10.y_m[:, 0] - s20.y_m[:, 0])
+        assert err.max() < 0.05, f"ego positions differ by up to {err.max():.3f} m"
