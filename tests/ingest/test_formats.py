@@ -8,6 +8,7 @@ import json
 import logging
 import re
 import struct
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from mcap.writer import Writer
 from bcsac.ingest.errors import RejectedInput
 from bcsac.ingest.formats import (
     InputUnit,
+    _common,
     discover,
     read_raw_floor,
     read_unit,
@@ -86,7 +88,7 @@ def random_log(seed: int, n_tracks: int = 6, n_times: int = 12) -> RawLog:
     ids = np.array(["ego", *[f"t{i:02d}" for i in range(1, n_tracks)]])
     ti, tt = np.meshgrid(np.arange(n_tracks), np.arange(n_times))
     track_index, step = ti.ravel(), tt.ravel()
-    order = np.lexsort((track_index, step))
+    order = np.lexsort((step, track_index))  # canonical: by track, then time
     n = order.size
     vx = rng.normal(size=n) * 7.0
     vx[rng.random(n) < 0.2] = np.nan
@@ -177,6 +179,131 @@ def test_canonical_order_sorts_tracks_and_observations() -> None:
         vy_mps=t.vy_mps[obs],
     )
     assert_logs_equal(with_canonical_order(replace(log, tracks=shuffled)), log)
+
+
+# ---------------------------------------------------------------- canonical order of every reader
+
+
+def assert_track_time_order(t: RawTracks) -> None:
+    """Ego first, other tracks by id; observations sorted by (track_index, time_ns)."""
+    ti, tn = t.track_index.astype(np.int64), t.time_ns
+    assert np.all(np.diff(ti) >= 0), "observations not grouped by track"
+    assert np.all((np.diff(tn) >= 0) | (np.diff(ti) > 0)), "a track's times go backward"
+    assert np.array_equal(np.unique(ti), np.arange(t.n_tracks)), "a track without observations"
+    others = t.track_id[~t.is_ego].tolist()
+    assert others == sorted(others) and not t.is_ego[int(t.is_ego.any()) :].any()
+
+
+def _interleaved_rows(table: pa.Table, seed: int) -> pa.Table:
+    """``table``'s rows in a random order that keeps each track's rows in their order."""
+    rng = np.random.default_rng(seed)
+    track = np.array(table["track_id"].to_pylist())
+    keys = rng.random(table.num_rows)
+    for name in np.unique(track).tolist():  # each track takes its sorted share of the keys
+        rows = np.flatnonzero(track == name)
+        keys[rows] = np.sort(keys[rows])
+    return table.take(pa.array(np.argsort(keys)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_reader_sorts_by_track_then_time(tmp_path: Path, seed: int) -> None:
+    log = random_log(seed, n_tracks=9, n_times=15)
+    assert_track_time_order(log.tracks)
+    write_mcap(log, tmp_path / "a.mcap", chunk_size=700, shuffle_seed=seed)
+    from_mcap = read_one_mcap(tmp_path / "a.mcap")
+    tracks_path = write_parquet([log], tmp_path / "a")[0]
+    table = _interleaved_rows(pq.read_table(tracks_path), seed)
+    pq.write_table(table, tracks_path, row_group_size=37)  # several dictionaries to unify
+    (from_parquet,) = _read_parquet([tracks_path])
+    for got in (from_mcap, from_parquet):
+        assert_track_time_order(got.tracks)
+        assert_logs_equal(got, log)
+
+
+def test_parquet_track_major_file_reads_the_same(tmp_path: Path) -> None:
+    """A file already in canonical (track, time) order, with the ego's rows last."""
+    log = make_golden.golden_log()
+    tracks_path = write_parquet([log], tmp_path / "g")[0]
+    table = pq.read_table(tracks_path)
+    track = np.array(table["track_id"].to_pylist())
+    rank = np.select([track == "ego"], [9], np.searchsorted(["car-1", "ped-7"], track))
+    order = np.lexsort((table["timestamp_ns"].to_numpy(), rank))
+    pq.write_table(table.take(pa.array(order)), tracks_path)
+    (got,) = _read_parquet([tracks_path])
+    assert_logs_equal(got, replace(log, map=RawMap.empty(), lights=RawLights.empty()))
+
+
+def test_parquet_interleaved_logs_and_null_strings(tmp_path: Path) -> None:
+    logs = [random_log(5, n_tracks=4, n_times=6), simple_log("log-c")]
+    tracks_path = write_parquet(logs, tmp_path / "set")[0]
+    # interleave the two logs' rows, keeping each track's rows in time order
+    table = _interleaved_rows(pq.read_table(tracks_path), 1)
+    pq.write_table(table, tracks_path, row_group_size=10)
+    got = _read_parquet([tracks_path])
+    first = table["log_id"][0].as_py()
+    assert [g.log_id for g in got] == [first, ({"rand-5", "log-c"} - {first}).pop()]
+    for g in got:
+        assert_logs_equal(g, next(log for log in logs if log.log_id == g.log_id))
+    # a null track id reads as "", the same track as an explicit ""
+    ids = table["track_id"].to_pylist()
+    ids = [None if i == "t01" and k % 2 else "" if i == "t01" else i for k, i in enumerate(ids)]
+    pq.write_table(table.set_column(4, "track_id", pa.array(ids, pa.string())), tracks_path)
+    rand = next(g for g in _read_parquet([tracks_path]) if g.log_id == "rand-5")
+    assert rand.tracks.track_id.tolist() == ["ego", "", "t02", "t03"]
+    assert_track_time_order(rand.tracks)
+
+
+def test_mcap_third_party_object_fields(tmp_path: Path) -> None:
+    """Integer track ids read as their decimal string; null floats as NaN; ints as floats."""
+    path = tmp_path / "a.mcap"
+    body = {
+        "timestamp_ns": T0_NS, "track_id": [7, "b"], "type": ["vehicle", "cyclist"],
+        "x": [1, 2.5], "y": [None, 0.0], "heading": [0.0, 0.0], "vx": [None, None],
+        "vy": [0, 0], "length": [None, 2.0], "width": [None, 1.0],
+    }  # fmt: skip
+    info = {"log_id": "x", "vehicle_id": "v", "day": "2023-11-14"}
+    _write_raw_mcap(
+        path,
+        [
+            ("/bcsac/log_info", T0_NS, info),
+            ("/bcsac/ego_state", T0_NS, {"timestamp_ns": T0_NS, **dict.fromkeys(
+                ("x", "y", "heading", "vx", "vy", "length", "width"), 0.0)}),
+            ("/bcsac/tracked_objects", T0_NS + 1, {**body, "timestamp_ns": T0_NS + 1}),
+            ("/bcsac/tracked_objects", T0_NS, body),
+        ],
+    )  # fmt: skip
+    t = read_one_mcap(path).tracks
+    assert t.track_id.tolist() == ["ego", "7", "b"]
+    assert t.track_index.tolist() == [0, 1, 1, 2, 2] and t.time_ns[1] == T0_NS
+    assert t.x_m.tolist() == [0.0, 1.0, 1.0, 2.5, 2.5] and np.isnan(t.y_m[1])
+    assert t.size_default.tolist() == [False, True, False]
+    assert t.track_type.tolist() == [AgentType.VEHICLE, AgentType.VEHICLE, AgentType.CYCLIST]
+
+
+def test_mcap_columns_of_different_lengths_are_rejected(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    write_mcap(make_golden.golden_log(), path)
+    topic = "/bcsac/tracked_objects"
+    _rewrite_mcap(path, lambda t, b: {**b, "x": b["x"][:-1]} if t == topic else b)
+    reason = _reason(_unit("bcsac-mcap", path))
+    assert reason.endswith("message: columns of different lengths in one message")
+
+
+def test_grouped_median_matches_nanmedian() -> None:
+    rng = np.random.default_rng(0)
+    counts = rng.integers(1, 9, 200)
+    group = np.repeat(np.arange(counts.size), counts)
+    values = rng.choice([1.5, 2.0, 4.25, np.nan], group.size)
+    values[group % 3 == 0] = 7.0  # constant groups
+    values[group % 7 == 0] = np.nan  # groups without a value
+    values = values.astype(np.float32)
+    got = _common.grouped_median(values, counts)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        want = [np.nanmedian(values[group == g].astype(np.float64)) for g in range(counts.size)]
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(_common.group_median(group, values, counts.size), want)
 
 
 # ---------------------------------------------------------------- MCAP
@@ -470,7 +597,7 @@ def test_parquet_nulls_and_median_box(tmp_path: Path) -> None:
     (got,) = _read_parquet([tmp_path / "m.tracks.parquet"])
     assert got.tracks.length_m.tolist() == pytest.approx([4.5, 3.0, 0.6])  # median of 1.5, 3, 4.5
     assert got.tracks.size_default.tolist() == [False, False, True]
-    assert np.isnan(got.tracks.vx_mps[2])
+    assert np.isnan(got.tracks.vx_mps[6])  # ped-7 at its first time
 
 
 def test_parquet_optional_columns_may_be_absent(tmp_path: Path) -> None:
@@ -555,8 +682,8 @@ def _check_golden_literals(log: RawLog) -> None:
     t = log.tracks
     assert t.track_id.tolist() == ["ego", "car-1", "ped-7"]
     assert t.track_type.tolist() == [AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN]
-    assert t.track_index.tolist() == [0, 1, 2, 0, 1, 0, 2, 1]
-    assert (t.time_ns[-1], t.x_m[5], t.y_m[5]) == (
+    assert t.track_index.tolist() == [0, 0, 0, 1, 1, 1, 2, 2]
+    assert (t.time_ns[5], t.x_m[2], t.y_m[2]) == (
         1_700_000_000_200_000_001,
         0.30000000000000004,
         5e-324,

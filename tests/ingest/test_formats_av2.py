@@ -118,8 +118,20 @@ def test_av2_tracks(tmp_path: Path) -> None:
     assert t.length_m.tolist() == pytest.approx([e[0] for e in expected])
     assert t.width_m.tolist() == pytest.approx([e[1] for e in expected])
     assert t.size_default.all()
-    assert t.n_obs == 24 and np.all(np.diff(t.time_ns) >= 0)
+    assert t.n_obs == 24 and t.track_index.tolist() == np.repeat(np.arange(8), 3).tolist()
+    assert np.all(np.diff(t.time_ns.reshape(8, 3), axis=1) > 0)
     assert np.all(t.vx_mps == 12.5) and np.all(t.vy_mps == -5.0)
+
+
+def test_av2_shuffled_rows_read_sorted_by_track_then_time(tmp_path: Path) -> None:
+    expected = read_one(*write_av2(tmp_path / "a")).tracks
+    table = scenario_table()
+    shuffled = table.take(pa.array(np.random.default_rng(4).permutation(table.num_rows)))
+    t = read_one(*write_av2(tmp_path / "b", shuffled)).tracks
+    assert np.all(np.diff(t.track_index) >= 0)
+    assert np.all((np.diff(t.time_ns) > 0) | (np.diff(t.track_index) > 0))
+    for name in ("track_id", "track_index", "time_ns", "x_m", "y_m", "heading_rad"):
+        assert np.array_equal(getattr(t, name), getattr(expected, name)), name
 
 
 def test_av2_timestamps_follow_the_official_api(tmp_path: Path) -> None:

@@ -6,6 +6,7 @@ import numpy as np
 
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.errors import RejectedInput
+from bcsac.ingest.resample import sorted_by_track_time
 from bcsac.schema import RawLog
 
 
@@ -46,6 +47,8 @@ def _check_finite(log: RawLog) -> None:
 
 def _check_duplicates(log: RawLog) -> None:
     t = log.tracks
+    if sorted_by_track_time(t.track_index, t.time_ns):
+        return  # strictly increasing times within every track: no duplicates
     order = np.lexsort((t.time_ns, t.track_index))
     track = t.track_index[order]
     time = t.time_ns[order]

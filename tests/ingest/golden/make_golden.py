@@ -41,13 +41,14 @@ def golden_log() -> RawLog:
         length_m=np.array([4.5, 4.2, 0.6], np.float32),
         width_m=np.array([2.0, 1.8, 0.6], np.float32),
         size_default=np.array([False, False, True]),
-        track_index=np.array([0, 1, 2, 0, 1, 0, 2, 1], np.int32),
-        time_ns=T0_NS + DT_NS * np.array([0, 0, 0, 1, 1, 2, 2, 3], np.int64),
-        x_m=np.array([0.0, 10.1, -3.3, 0.1, 10.3, 0.30000000000000004, -3.2, 10.7]),
-        y_m=np.array([0.0, 3.5, 7.0, 1e-300, 3.5, 5e-324, 7.1, 3.5]),
-        heading_rad=np.array([0.0, 3.141592653589793, -1.5, 0.0, 3.14, 0.01, -1.4, 3.1]),
-        vx_mps=np.array([1.5, -2.0, np.nan, 1.5, -2.0, 1.5, 0.5, -2.0]),
-        vy_mps=np.array([0.0, 0.0, np.nan, 0.0, 0.0, 0.0, 0.5, 0.0]),
+        # observations in canonical order: by track, then time
+        track_index=np.array([0, 0, 0, 1, 1, 1, 2, 2], np.int32),
+        time_ns=T0_NS + DT_NS * np.array([0, 1, 2, 0, 1, 3, 0, 2], np.int64),
+        x_m=np.array([0.0, 0.1, 0.30000000000000004, 10.1, 10.3, 10.7, -3.3, -3.2]),
+        y_m=np.array([0.0, 1e-300, 5e-324, 3.5, 3.5, 3.5, 7.0, 7.1]),
+        heading_rad=np.array([0.0, 0.0, 0.01, 3.141592653589793, 3.14, 3.1, -1.5, -1.4]),
+        vx_mps=np.array([1.5, 1.5, 1.5, -2.0, -2.0, -2.0, np.nan, 0.5]),
+        vy_mps=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan, 0.5]),
     )
     lane, edge, walk = (
         MapFeatureType.LANE_CENTERLINE,

@@ -7,17 +7,21 @@ compression and messages in any order all read the same.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import logging
 import struct
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from functools import partial
 from itertools import chain
 from operator import itemgetter
 from pathlib import Path
 from typing import IO, Any, BinaryIO, cast
 
 import numpy as np
+import pyarrow as pa
 import zstandard
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message
@@ -26,7 +30,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from bcsac import __version__
 from bcsac.ingest.errors import RejectedInput
-from bcsac.ingest.formats import _common
+from bcsac.ingest.formats import _arrow, _common
 from bcsac.ingest.formats._mcap_schemas import (
     BCSAC_TOPICS,
     EGO_TOPIC,
@@ -49,6 +53,7 @@ _COMPRESSION = {
     "none": CompressionType.NONE,
 }
 _OBJECT_FLOATS = ("x", "y", "heading", "vx", "vy", "length", "width")
+_OBJECT_STRINGS = ("track_id", "type")
 
 Payloads = dict[str, list[tuple[int, bytes]]]
 """topic -> [(log_time_ns, message bytes)] in file order."""
@@ -257,24 +262,43 @@ def count_mcap_messages(path: Path) -> int:
 # ---------------------------------------------------------------- decoding (pure)
 
 
+_BATCH = 256
+"""Messages decoded per batch: their Python objects become arrays before the next batch."""
+_TRACKS_LABEL = f"{EGO_TOPIC} / {OBJECTS_TOPIC}"
+_OBJECT_FIELDS: dict[str, type] = {"track_id": str, "type": str} | dict.fromkeys(
+    _OBJECT_FLOATS, float
+)
+_LIGHT_FIELDS: dict[str, type] = {
+    "light_id": int,
+    "x": float,
+    "y": float,
+    "lane_id": int,
+    "state": str,
+}
+Columns = dict[str, list[Any]]
+"""One topic's entries, field -> its parts (one per batch): numpy arrays, Arrow for strings;
+``timestamp_ns`` is repeated for each entry."""
+
+
+def _loads_one(topic: str, log_time: int, data: bytes) -> Any:
+    try:
+        return json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        reason = f"malformed JSON in a {topic} message (log time {log_time}): {e}"
+        raise RejectedInput(reason) from e
+
+
 def _loads(topic: str, items: list[tuple[int, bytes]]) -> list[Any]:
-    """json.loads each message of one topic, in file order."""
-    out = []
-    for log_time, data in items:
-        try:
-            out.append(json.loads(data))
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            reason = f"malformed JSON in a {topic} message (log time {log_time}): {e}"
-            raise RejectedInput(reason) from e
-    return out
+    """json.loads each message of one topic, in the given order."""
+    loads = json.loads
+    try:
+        return [loads(data) for _, data in items]
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return [_loads_one(topic, t, data) for t, data in items]  # raises for the culprit
 
 
 def _column(msgs: list[Any], name: str) -> list[Any]:
     return list(map(itemgetter(name), msgs))
-
-
-def _flat(msgs: list[Any], name: str) -> list[Any]:
-    return list(chain.from_iterable(_column(msgs, name)))
 
 
 def _ints(values: list[Any], what: str) -> np.ndarray:
@@ -284,34 +308,78 @@ def _ints(values: list[Any], what: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def _repeat_times(msgs: list[Any], fields: tuple[str, ...]) -> np.ndarray:
-    """Each message's timestamp repeated once per entry of its columns (which must agree)."""
-    counts = [np.fromiter(map(len, _column(msgs, f)), np.int64, len(msgs)) for f in fields]
+def _guarded(topic: str, fn: Callable[..., Any], *args: Any) -> Any:
+    """Run one decoder, turning a malformed message into a :class:`RejectedInput`."""
+    try:
+        return fn(*args)
+    except KeyError as e:
+        raise RejectedInput(f"malformed {topic} message: missing field {e}") from e
+    except (TypeError, ValueError) as e:
+        raise RejectedInput(f"malformed {topic} message: {e}") from e
+
+
+def _ego_batch(msgs: list[Any]) -> dict[str, Any]:
+    """Ego messages (one entry each) -> flat columns."""
+    cols = {"timestamp_ns": _ints(_column(msgs, "timestamp_ns"), "timestamp_ns")}
+    return cols | {f: np.asarray(_column(msgs, f), np.float64) for f in _OBJECT_FLOATS}
+
+
+def _values(kind: type, name: str, lists: list[Any], n: int) -> Any:
+    """The ``n`` entries of one field's lists: float64 (``null`` as NaN), int64, or Arrow strings
+    (a non-string entry as ``str(entry)``)."""
+    if kind is float:
+        return np.fromiter(chain.from_iterable(lists), np.float64, n)
+    if kind is int:
+        return _ints(list(chain.from_iterable(lists)), name)
+    return _arrow.string_list_array(lists).flatten()
+
+
+def _list_batch(fields: dict[str, type], msgs: list[Any]) -> dict[str, Any]:
+    """Columnar messages (one equally long list per field) -> flat columns; one conversion per
+    field and batch, no Python loop over entries."""
+    lists = {f: _column(msgs, f) for f in fields}
+    counts = [np.fromiter(map(len, v), np.int64, len(msgs)) for v in lists.values()]
     if any(not np.array_equal(counts[0], c) for c in counts[1:]):
         raise ValueError("columns of different lengths in one message")
-    return np.repeat(_ints(_column(msgs, "timestamp_ns"), "timestamp_ns"), counts[0])
-
-
-def _decode_tracks(ego: list[Any], objects: list[Any]) -> RawTracks:
-    obj_fields = ("track_id", "type", *_OBJECT_FLOATS)
-    obj_time = _repeat_times(objects, obj_fields)
-    ego_time = _ints(_column(ego, "timestamp_ns"), "timestamp_ns")
+    n = int(counts[0].sum())
     cols = {
-        f: np.concatenate(
-            [np.asarray(_column(ego, f), np.float64), np.asarray(_flat(objects, f), np.float64)]
-        )
-        for f in _OBJECT_FLOATS
+        "timestamp_ns": np.repeat(_ints(_column(msgs, "timestamp_ns"), "timestamp_ns"), counts[0])
     }
-    obj_types = _common.codes_from_names(
-        np.asarray(_flat(objects, "type"), np.str_), AgentType, "agent type"
+    return cols | {f: _values(kind, f, lists[f], n) for f, kind in fields.items()}
+
+
+def _batched(
+    topic: str, payloads: Payloads, decode: Callable[[list[Any]], dict[str, Any]]
+) -> Columns:
+    """json.loads one topic's messages in log-time order and decode them a batch at a time, so
+    only one batch of Python objects is alive at once."""
+    items = sorted(payloads.get(topic, []), key=itemgetter(0))
+    label = _TRACKS_LABEL if topic in (EGO_TOPIC, OBJECTS_TOPIC) else topic
+    batches = [items[i : i + _BATCH] for i in range(0, len(items), _BATCH)] or [[]]
+    parts = [_guarded(label, decode, _loads(topic, batch)) for batch in batches]
+    return {f: [p[f] for p in parts] for f in parts[0]}
+
+
+def _strings(parts: list[pa.Array]) -> tuple[np.ndarray, np.ndarray]:
+    return _arrow.string_codes(pa.chunked_array(parts, pa.string()), null_name="None")
+
+
+def _decode_tracks(ego: Columns, objects: Columns) -> RawTracks:
+    """Ego rows (track ``ego``, a vehicle) and object rows, in canonical order."""
+    time_ns = np.concatenate(ego["timestamp_ns"] + objects["timestamp_ns"])
+    n_ego = sum(map(len, ego["timestamp_ns"]))
+    id_code, ids = _strings(objects["track_id"])
+    keys = _common.track_keys(
+        np.arange(time_ns.size) < n_ego,
+        np.concatenate([np.full(n_ego, len(ids), np.int32), id_code]),
+        np.append(ids, EGO_TRACK_ID),
     )
-    return _common.build_tracks(
-        is_ego=np.concatenate([np.ones(ego_time.size, bool), np.zeros(obj_time.size, bool)]),
-        track_id=np.concatenate(
-            [np.full(ego_time.size, EGO_TRACK_ID), np.asarray(_flat(objects, "track_id"), np.str_)]
-        ),
-        type_code=np.concatenate([np.full(ego_time.size, AgentType.VEHICLE, np.int8), obj_types]),
-        time_ns=np.concatenate([ego_time, obj_time]),
+    obj_type = _common.enum_codes(*_strings(objects["type"]), AgentType, "agent type")
+    cols = {f: np.concatenate(ego[f] + objects[f]) for f in _OBJECT_FLOATS}
+    return _common.assemble_tracks(
+        keys,
+        _common.sort_by_track_time(keys, time_ns),
+        type_code=np.concatenate([np.full(n_ego, AgentType.VEHICLE, np.int8), obj_type]),
         xy_heading=(cols["x"], cols["y"], cols["heading"]),
         v_mps=(cols["vx"], cols["vy"]),
         size_m=(cols["length"], cols["width"]),
@@ -319,7 +387,7 @@ def _decode_tracks(ego: list[Any], objects: list[Any]) -> RawTracks:
 
 
 def _decode_map(msgs: list[Any]) -> RawMap:
-    features = _flat(msgs, "features")
+    features = list(chain.from_iterable(_column(msgs, "features")))
     xs, ys, succ = _column(features, "x"), _column(features, "y"), _column(features, "successors")
     counts = np.fromiter(map(len, xs), np.int64, len(features))
     if not np.array_equal(counts, np.fromiter(map(len, ys), np.int64, len(features))):
@@ -336,16 +404,14 @@ def _decode_map(msgs: list[Any]) -> RawMap:
     )
 
 
-def _decode_lights(msgs: list[Any]) -> RawLights:
-    time_ns = _repeat_times(msgs, ("light_id", "x", "y", "lane_id", "state"))
-    states = np.asarray(_flat(msgs, "state"), np.str_)
+def _decode_lights(lights: Columns) -> RawLights:
     return _common.build_lights(
-        light_id=_ints(_flat(msgs, "light_id"), "light_id"),
-        x_m=np.asarray(_flat(msgs, "x"), np.float64),
-        y_m=np.asarray(_flat(msgs, "y"), np.float64),
-        lane_id=_ints(_flat(msgs, "lane_id"), "lane_id"),
-        time_ns=time_ns,
-        state=_common.codes_from_names(states, LightState, "light state"),
+        light_id=np.concatenate(lights["light_id"]),
+        x_m=np.concatenate(lights["x"]),
+        y_m=np.concatenate(lights["y"]),
+        lane_id=np.concatenate(lights["lane_id"]),
+        time_ns=np.concatenate(lights["timestamp_ns"]),
+        state=_common.enum_codes(*_strings(lights["state"]), LightState, "light state"),
     )
 
 
@@ -359,16 +425,6 @@ def _log_info(msgs: list[Any]) -> dict[str, str]:
         raise RejectedInput(f"malformed {LOG_INFO_TOPIC} message: missing {e}") from e
 
 
-def _guarded(topic: str, fn: Any, *msgs: list[Any]) -> Any:
-    """Run one decoder, turning a malformed message into a :class:`RejectedInput`."""
-    try:
-        return fn(*msgs)
-    except KeyError as e:
-        raise RejectedInput(f"malformed {topic} message: missing field {e}") from e
-    except (TypeError, ValueError) as e:
-        raise RejectedInput(f"malformed {topic} message: {e}") from e
-
-
 def decode_log(topics: list[str], payloads: Payloads) -> RawLog:
     """Build the :class:`RawLog` from the scanned topics and payloads of one MCAP file."""
     if EGO_TOPIC not in topics:
@@ -377,23 +433,38 @@ def decode_log(topics: list[str], payloads: Payloads) -> RawLog:
     ignored = [t for t in topics if t not in BCSAC_TOPICS]
     if ignored:
         logger.info("ignoring non-bcsac MCAP channels: %s", ", ".join(ignored))
-    msgs = {t: _loads(t, sorted(payloads.get(t, []), key=itemgetter(0))) for t in BCSAC_TOPICS}
-    info = _log_info(msgs[LOG_INFO_TOPIC])
-    tracks = _guarded(
-        f"{EGO_TOPIC} / {OBJECTS_TOPIC}", _decode_tracks, msgs[EGO_TOPIC], msgs[OBJECTS_TOPIC]
-    )
+    info = _log_info(_loads(LOG_INFO_TOPIC, payloads.get(LOG_INFO_TOPIC, [])))
+    ego = _batched(EGO_TOPIC, payloads, _ego_batch)
+    objects = _batched(OBJECTS_TOPIC, payloads, partial(_list_batch, _OBJECT_FIELDS))
+    map_msgs = _loads(MAP_TOPIC, sorted(payloads.get(MAP_TOPIC, []), key=itemgetter(0)))
     return RawLog(
         log_id=info["log_id"],
         vehicle_id=info["vehicle_id"],
         day=info["day"],
-        tracks=tracks,
-        map=_guarded(MAP_TOPIC, _decode_map, msgs[MAP_TOPIC]),
-        lights=_guarded(LIGHTS_TOPIC, _decode_lights, msgs[LIGHTS_TOPIC]),
+        tracks=_decode_tracks(ego, objects),
+        map=_guarded(MAP_TOPIC, _decode_map, map_msgs),
+        lights=_decode_lights(
+            _batched(LIGHTS_TOPIC, payloads, partial(_list_batch, _LIGHT_FIELDS))
+        ),
         source_format=FORMAT,
     )
 
 
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while decoding: the batches allocate many containers
+    and every collection would walk them (reference counting still frees everything)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def read_mcap(path: Path) -> RawLog:
     """Read one bcsac MCAP file."""
-    topics, payloads = scan_mcap(path)
-    return decode_log(topics, payloads)
+    with _gc_paused():
+        topics, payloads = scan_mcap(path)
+        return decode_log(topics, payloads)

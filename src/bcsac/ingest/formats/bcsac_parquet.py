@@ -7,6 +7,7 @@ Reading is vectorised with pyarrow + numpy; the only Python loops run over logs 
 
 from __future__ import annotations
 
+import enum
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -19,7 +20,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from bcsac.ingest.errors import RejectedInput
-from bcsac.ingest.formats import _common
+from bcsac.ingest.formats import _arrow, _common
 from bcsac.schema import AgentType, LightState, MapFeatureType, RawLights, RawLog, RawMap
 
 logger = logging.getLogger(__name__)
@@ -198,138 +199,153 @@ def write_parquet(logs: Sequence[RawLog], stem: Path) -> list[Path]:
 # ---------------------------------------------------------------- reading (IO)
 
 
+def _cast(column: _arrow.Column, field: pa.Field, role: str) -> pa.ChunkedArray | pa.Array:
+    """``column`` as ``field``'s type (strings as ``dictionary<int32, string>``); reject if not."""
+    try:
+        if field.type == pa.string():
+            return _arrow.as_string_dictionary(column)
+        return pc.cast(column, field.type)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as e:
+        got = column.type.value_type if pa.types.is_dictionary(column.type) else column.type
+        reason = f"column {field.name} of the bcsac {role} table is {got}, expected {field.type}"
+        raise RejectedInput(reason) from e
+
+
 def read_role_table(path: Path, role: str) -> pa.Table:
-    """Read one bcsac table's known columns, cast to the layout's types; reject missing columns."""
+    """Read one bcsac table's known columns, cast to the layout's types (string columns as
+    dictionaries: Parquet decodes them without building a string per row); reject missing
+    columns."""
     names = pq.read_schema(path).names
     missing = [c for c in required_columns(role) if c not in names]
     if missing:
         raise RejectedInput(f"bcsac {role} table is missing column(s): {', '.join(missing)}")
-    table = pq.read_table(path, columns=[c for c in SCHEMAS[role].names if c in names])
-    columns = {}
-    for field in SCHEMAS[role]:
-        if field.name not in names:
-            columns[field.name] = pa.nulls(table.num_rows, field.type)
-            continue
-        try:
-            columns[field.name] = pc.cast(table[field.name], field.type)
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as e:
-            got = table.schema.field(field.name).type
-            reason = (
-                f"column {field.name} of the bcsac {role} table is {got}, expected {field.type}"
-            )
-            raise RejectedInput(reason) from e
+    present = [f for f in SCHEMAS[role] if f.name in names]
+    strings = [f.name for f in present if f.type == pa.string()]
+    with pq.ParquetFile(path, read_dictionary=strings) as parquet:  # one chunk per row group
+        table = parquet.read(columns=[f.name for f in present])
+    columns = {
+        field.name: _cast(table[field.name], field, role)
+        if field.name in names
+        else pa.nulls(table.num_rows, field.type)
+        for field in SCHEMAS[role]
+    }
     return pa.table(columns)
 
 
 # ---------------------------------------------------------------- decoding (pure)
 
 
-Column: TypeAlias = pa.Array | pa.ChunkedArray
+_TRACK_FLOATS = ("x", "y", "heading", "vx", "vy", "length", "width")
+Rows: TypeAlias = np.ndarray | None
+"""Row indices (file order) of one log in a table; ``None`` = every row."""
 
 
-def _floats(column: Column) -> np.ndarray:
-    return np.asarray(pc.fill_null(column, np.nan).to_numpy(), np.float64)
-
-
-def _ints(column: Column, role: str, name: str) -> np.ndarray:
+def _ints(column: _arrow.Column, role: str, name: str) -> np.ndarray:
     if column.null_count:
         raise RejectedInput(f"column {name} of the bcsac {role} table has null values")
     return np.asarray(column.to_numpy(), np.int64)
 
 
-def _strings(column: Column) -> np.ndarray:
-    return np.asarray(pc.fill_null(column, "").to_numpy(zero_copy_only=False), np.str_)
-
-
-def _lists(column: Column) -> tuple[np.ndarray, Column]:
+def _lists(column: _arrow.Column) -> tuple[np.ndarray, _arrow.Column]:
     """Per-row lengths (null list = empty) and the flat values."""
     lengths = np.asarray(pc.fill_null(pc.list_value_length(column), 0).to_numpy(), np.int64)
     return lengths, pc.list_flatten(column)
 
 
-def _groups(log_id: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Distinct log ids in order of first appearance and the row indices (file order) of each."""
-    if log_id.size == 0:
-        return log_id, []
-    ids, first, inverse = np.unique(log_id, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    rank = np.empty(ids.size, np.int64)
-    rank[np.argsort(first)] = np.arange(ids.size)
-    order = np.argsort(rank[inverse], kind="stable")
-    bounds = np.cumsum(np.bincount(rank[inverse], minlength=ids.size))[:-1]
-    return ids[np.argsort(first)], np.split(order, bounds)
+def _log_groups(log_id: _arrow.Column) -> list[Rows]:
+    """The rows of each log, logs in order of first appearance (``[None]`` for a single log)."""
+    codes, names = _arrow.string_codes(log_id)
+    if len(names) <= 1:
+        return [None] if codes.size else []
+    codes, names = _common.distinct_codes(codes, names)  # merge a null with an existing ""
+    counts = np.bincount(codes, minlength=names.size)
+    present = np.flatnonzero(counts)
+    if present.size <= 1:
+        return [None] * present.size
+    order = np.argsort(codes, kind="stable")  # by log, file order within a log
+    groups = np.split(order, np.cumsum(counts[present])[:-1])
+    first_rows = [int(rows[0]) for rows in groups]
+    return [groups[i] for i in np.argsort(first_rows).tolist()]
 
 
-def _check_forward(
-    log_id: str, is_ego: np.ndarray, track_id: np.ndarray, time_ns: np.ndarray
-) -> None:
-    """Reject if any track's timestamps decrease in file order."""
-    key = np.char.add(np.where(is_ego, "0", "1"), track_id)
-    _, track = np.unique(key, return_inverse=True)
-    track = track.reshape(-1)
-    order = np.argsort(track, kind="stable")  # by track, file order within a track
-    back = (np.diff(time_ns[order]) < 0) & (np.diff(track[order]) == 0)
-    if back.any():
-        bad = track_id[order[int(np.argmax(back)) + 1]]
+def _first(table: pa.Table, name: str, rows: Rows) -> str:
+    """The value of column ``name`` in a log's first row."""
+    return str(table[name][0 if rows is None else int(rows[0])].as_py())
+
+
+def _track_columns(table: pa.Table) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Every tracks column as one numpy array (``track_id`` as codes into its dictionary,
+    ``type`` as :class:`AgentType` codes), and that dictionary of track names."""
+    name_code, names = _arrow.string_codes(table["track_id"])
+    type_code, type_names = _arrow.string_codes(table["type"])
+    cols = {f: _arrow.floats(table[f]) for f in _TRACK_FLOATS}
+    cols["is_ego"] = _arrow.bools(table["is_ego"])
+    cols["name_code"] = name_code
+    cols["type_code"] = _common.enum_codes(type_code, type_names, AgentType, "agent type")
+    cols["time_ns"] = _ints(table["timestamp_ns"], "tracks", "timestamp_ns")
+    return cols, names
+
+
+def _log_tracks(
+    table: pa.Table, columns: dict[str, np.ndarray], names: np.ndarray, rows: Rows
+) -> RawLog:
+    """The tracks part of one log; reject if a track's timestamps decrease in file order."""
+    log_id = _first(table, "log_id", rows)
+    c = columns if rows is None else {k: v[rows] for k, v in columns.items()}
+    keys = _common.track_keys(c["is_ego"], c["name_code"], names)
+    grouping, backward = _common.group_by_track(keys, c["time_ns"])
+    if backward >= 0:
+        bad = keys.track_id[keys.index[grouping.order[backward]]]
         raise RejectedInput(f"backward timestamps in track {bad} of log {log_id}")
-
-
-def _log_from_rows(table: pa.Table, rows: np.ndarray) -> RawLog:
-    """The tracks part of one log from its rows (file order) of the tracks table."""
-    t = table.take(pa.array(rows))
-    log_id = str(t["log_id"][0].as_py())
-    is_ego = np.asarray(pc.fill_null(t["is_ego"], False).to_numpy(zero_copy_only=False), bool)
-    track_id = _strings(t["track_id"])
-    time_ns = _ints(t["timestamp_ns"], "tracks", "timestamp_ns")
-    _check_forward(log_id, is_ego, track_id, time_ns)
-    tracks = _common.build_tracks(
-        is_ego=is_ego,
-        track_id=track_id,
-        type_code=_common.codes_from_names(_strings(t["type"]), AgentType, "agent type"),
-        time_ns=time_ns,
-        xy_heading=(_floats(t["x"]), _floats(t["y"]), _floats(t["heading"])),
-        v_mps=(_floats(t["vx"]), _floats(t["vy"])),
-        size_m=(_floats(t["length"]), _floats(t["width"])),
+    tracks = _common.assemble_tracks(
+        keys,
+        grouping,  # each track's rows come in time order, so grouping by track sorts
+        type_code=c["type_code"],
+        xy_heading=(c["x"], c["y"], c["heading"]),
+        v_mps=(c["vx"], c["vy"]),
+        size_m=(c["length"], c["width"]),
     )
     return RawLog(
         log_id=log_id,
-        vehicle_id=str(t["vehicle_id"][0].as_py()),
-        day=str(t["day"][0].as_py()),
+        vehicle_id=_first(table, "vehicle_id", rows),
+        day=_first(table, "day", rows),
         tracks=tracks,
         source_format=FORMAT,
     )
 
 
-def _map_from_rows(table: pa.Table, rows: np.ndarray) -> RawMap:
-    t = table.take(pa.array(rows))
+def _enum_column(column: _arrow.Column, kind: type[enum.IntEnum], what: str) -> np.ndarray:
+    return _common.enum_codes(*_arrow.string_codes(column), kind, what)
+
+
+def _map_from_rows(table: pa.Table, rows: Rows) -> RawMap:
+    t = table if rows is None else table.take(pa.array(rows))
     n_x, x = _lists(t["x"])
     n_y, y = _lists(t["y"])
     if not np.array_equal(n_x, n_y):
-        log_id = t["log_id"][0]
+        log_id = _first(t, "log_id", None)
         raise RejectedInput(f"a map feature of log {log_id} has x and y of different lengths")
     n_s, succ = _lists(t["successors"])
     return _common.build_map(
         feature_id=_ints(t["feature_id"], "map", "feature_id"),
-        feature_type=_common.codes_from_names(
-            _strings(t["type"]), MapFeatureType, "map feature type"
-        ),
+        feature_type=_enum_column(t["type"], MapFeatureType, "map feature type"),
         point_counts=n_x,
-        x_m=_floats(x),
-        y_m=_floats(y),
+        x_m=_arrow.floats(x),
+        y_m=_arrow.floats(y),
         successor_counts=n_s,
         successor_ids=_ints(succ, "map", "successors"),
     )
 
 
-def _lights_from_rows(table: pa.Table, rows: np.ndarray) -> RawLights:
-    t = table.take(pa.array(rows))
+def _lights_from_rows(table: pa.Table, rows: Rows) -> RawLights:
+    t = table if rows is None else table.take(pa.array(rows))
     return _common.build_lights(
         light_id=_ints(t["light_id"], "lights", "light_id"),
-        x_m=_floats(t["x"]),
-        y_m=_floats(t["y"]),
+        x_m=_arrow.floats(t["x"]),
+        y_m=_arrow.floats(t["y"]),
         lane_id=_ints(t["lane_id"], "lights", "lane_id"),
         time_ns=_ints(t["timestamp_ns"], "lights", "timestamp_ns"),
-        state=_common.codes_from_names(_strings(t["state"]), LightState, "light state"),
+        state=_enum_column(t["state"], LightState, "light state"),
     )
 
 
@@ -345,17 +361,13 @@ def _roles(paths: Sequence[Path]) -> dict[str, Path]:
     return roles
 
 
-def _parts(
-    path: Path | None, role: str, build: Callable[[pa.Table, np.ndarray], Any]
-) -> dict[str, Any]:
+def _parts(path: Path | None, role: str, build: Callable[[pa.Table, Rows], Any]) -> dict[str, Any]:
     """log_id -> map or lights of that log, from one map/lights table (empty when no file)."""
     if path is None:
         return {}
     table = read_role_table(path, role)
-    log_ids, row_groups = _groups(_strings(table["log_id"]))
     return {
-        str(log_id): build(table, rows)
-        for log_id, rows in zip(log_ids.tolist(), row_groups, strict=True)
+        _first(table, "log_id", rows): build(table, rows) for rows in _log_groups(table["log_id"])
     }
 
 
@@ -363,8 +375,8 @@ def read_parquet_files(paths: Sequence[Path]) -> list[RawLog]:
     """Read one bcsac Parquet unit (a tracks file and optionally its map and lights files)."""
     roles = _roles(paths)
     tracks = read_role_table(roles["tracks"], "tracks")
-    _, row_groups = _groups(_strings(tracks["log_id"]))
-    logs = [_log_from_rows(tracks, rows) for rows in row_groups]
+    columns, names = _track_columns(tracks)
+    logs = [_log_tracks(tracks, columns, names, rows) for rows in _log_groups(tracks["log_id"])]
     maps = _parts(roles.get("map"), "map", _map_from_rows)
     lights = _parts(roles.get("lights"), "lights", _lights_from_rows)
     orphans = sorted((maps.keys() | lights.keys()) - {log.log_id for log in logs})
