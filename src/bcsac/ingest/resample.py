@@ -83,14 +83,21 @@ def finite_difference_tangent(
 def hermite(
     p0: np.ndarray, p1: np.ndarray, m0: np.ndarray, m1: np.ndarray, h: np.ndarray, w: np.ndarray
 ) -> np.ndarray:
-    """Cubic Hermite between p0 and p1 (tangents m0, m1, interval h s) at fraction w in [0, 1]."""
-    w2, w3 = w * w, w * w * w
-    return (
-        (2 * w3 - 3 * w2 + 1) * p0
-        + (w3 - 2 * w2 + w) * h * m0
-        + (-2 * w3 + 3 * w2) * p1
-        + (w3 - w2) * h * m1
-    )
+    """Cubic Hermite between p0 and p1 (tangents m0, m1, interval h s) at fraction w in [0, 1].
+
+    ``p0, p1, m0, m1``: (..., M); ``h, w``: (M,). Written as p0 plus polynomial weights of
+    (p1 - p0), m0 and m1, to keep temporaries few.
+    """
+    w2 = w * w
+    a = w2 * (3.0 - 2.0 * w)  # weight of p1 - p0
+    b = (w2 * w - 2.0 * w2 + w) * h  # weight of m0
+    c = (w2 * w - w2) * h  # weight of m1
+    out = p1 - p0
+    out *= a
+    out += p0
+    out += b * m0
+    out += c * m1
+    return out
 
 
 def interpolate_track(time_s: np.ndarray, pos: np.ndarray, query_s: np.ndarray) -> np.ndarray:
@@ -105,7 +112,7 @@ def interpolate_track(time_s: np.ndarray, pos: np.ndarray, query_s: np.ndarray) 
 def _queries(
     track_sorted: np.ndarray, time_rel: np.ndarray, grid: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Grid steps inside each track's observed span -> (query track, query step), ragged."""
+    """Grid steps inside each track's observed span -> (query group, query step), ragged."""
     starts = group_starts(track_sorted)
     first = np.flatnonzero(starts)
     last = np.append(first[1:] - 1, track_sorted.shape[0] - 1)
@@ -113,8 +120,8 @@ def _queries(
     k_hi = np.searchsorted(grid, time_rel[last], side="right") - 1
     counts = np.maximum(k_hi - k_lo + 1, 0)
     q_group = np.repeat(np.arange(first.shape[0]), counts)
-    within = np.arange(q_group.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
-    return q_group, np.repeat(k_lo, counts) + within
+    q_step = np.arange(q_group.shape[0]) + np.repeat(k_lo - (np.cumsum(counts) - counts), counts)
+    return q_group, q_step
 
 
 def sorted_by_track_time(track: np.ndarray, time_ns: np.ndarray) -> bool:
@@ -169,7 +176,10 @@ def resample_tracks(tracks: RawTracks, rate_hz: float, max_gap_s: float) -> Resa
     vel = np.stack([tracks.vx_mps[order], tracks.vy_mps[order]])
     vel = np.where(np.isfinite(vel), vel, tangent)
     lin = np.concatenate([unwrap_grouped(tracks.heading_rad[order], trk)[None], vel])
-    lin = lin[:, i0] + w * (lin[:, i1] - lin[:, i0])
+    lin0 = lin[:, i0]
+    lin = lin[:, i1] - lin0
+    lin *= w
+    lin += lin0
     xy = hermite(pos[:, i0], pos[:, i1], tangent[:, i0], tangent[:, i1], h_s, w)
     return Resampled(
         t_ref_ns=t_ref,
