@@ -52,6 +52,7 @@ def write_parts(
             compression_level=1,
             row_group_size=max_rows_per_file,
             write_statistics=["segment_id"] if "segment_id" in table.column_names else False,
+            use_dictionary=[f.name for f in table.schema if pa.types.is_string(f.type)],
         )
         records.append(
             {"path": str(path), "rows": chunk.num_rows, "bytes": path.stat().st_size,

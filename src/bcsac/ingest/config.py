@@ -31,7 +31,7 @@ class IngestConfig:
     """Share of (vehicle, day) pairs that go to the test split."""
     split_salt: str = "bcsac-split-v1"
     """Salt of the (vehicle, day) hash; change it to draw a different split."""
-    shard_target_bytes: int = 32 * 1024 * 1024
+    shard_target_bytes: int = 8 * 1024 * 1024
     """Inputs are grouped into shards of about this many bytes; a shard is the unit of work and resume."""
     max_rows_per_file: int = 2048
     """Upper bound on rows per Parquet part file (bounds file size)."""

@@ -30,30 +30,32 @@ def _near_path_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """All (segment, point) pairs with the point within ``radius_m`` of that segment's path.
 
-    paths_xy: (S, T, 2). Coarse ball queries around path samples spaced ``radius_m / 2`` apart, then
-    an exact nearest-path-point check in one KD-tree whose third axis separates segments.
+    paths_xy: (S, T, 2). Candidates are the points inside each path's bounding box grown by the
+    radius (a range of the x-sorted points, then a y test); an exact nearest-path-vertex check in
+    one KD-tree, whose third axis keeps segments apart, keeps the true ones.
     """
     n_seg, n_t, _ = paths_xy.shape
-    spacing = max(radius_m / 2.0, 1.0)
-    s = arc_length(paths_xy)
-    take = np.zeros((n_seg, n_t), dtype=bool)
-    take[:, [0, -1]] = True
-    bucket = np.floor(s / spacing)
-    take[:, 1:] |= bucket[:, 1:] != bucket[:, :-1]
-    seg_of, t_of = np.nonzero(take)
-    tree = cKDTree(points_xy)
-    hits = tree.query_ball_point(paths_xy[seg_of, t_of], r=radius_m + spacing / 2.0)
-    lens = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
-    point = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits] + [np.zeros(0, np.int64)])
-    key = np.unique(np.repeat(seg_of, lens) * points_xy.shape[0] + point)
-    seg, point = key // points_xy.shape[0], key % points_xy.shape[0]
+    by_x = np.argsort(points_xy[:, 0], kind="stable")
+    xs = points_xy[by_x, 0]
+    lo_xy = paths_xy.min(axis=1) - radius_m
+    hi_xy = paths_xy.max(axis=1) + radius_m
+    start = np.searchsorted(xs, lo_xy[:, 0], side="left")
+    count = np.searchsorted(xs, hi_xy[:, 0], side="right") - start
+    seg = np.repeat(np.arange(n_seg), count)
+    point = by_x[np.arange(seg.shape[0]) + np.repeat(start - (np.cumsum(count) - count), count)]
+    y = points_xy[point, 1]
+    inside = (y >= lo_xy[seg, 1]) & (y <= hi_xy[seg, 1])
+    seg, point = seg[inside], point[inside]
     sep = 10.0 * (radius_m + float(np.ptp(paths_xy)) + 1.0)
     path_tree = cKDTree(
         np.column_stack([paths_xy.reshape(-1, 2), np.repeat(np.arange(n_seg) * sep, n_t)])
     )
-    dist, _ = path_tree.query(np.column_stack([points_xy[point], seg * sep]), k=1)
+    dist, _ = path_tree.query(
+        np.column_stack([points_xy[point], seg * sep]), k=1, distance_upper_bound=radius_m * 1.0001
+    )
     ok = dist <= radius_m
-    return seg[ok], point[ok]
+    order = np.lexsort((point[ok], seg[ok]))
+    return seg[ok][order], point[ok][order]
 
 
 def clip_map(raw: RawMap, paths_xy: np.ndarray, radius_m: float) -> Polylines:
