@@ -77,14 +77,26 @@ class Movers:
     b_max_mps2: np.ndarray
     commit: np.ndarray
     """Approach (see :class:`World`) the mover has committed to cross on yellow, -1 if none."""
+    b_commit_mps2: np.ndarray
+    """A mover that would need more than this to stop at a yellow signal crosses instead."""
     force_until_s: np.ndarray
     force_acc_mps2: np.ndarray
     runner: np.ndarray
     """Ignores signals and crossing traffic until it has crossed approach ``commit``."""
+    wrap_m: np.ndarray
+    """Lap length of the carriageway (``inf`` on open ones)."""
+    next_ap: np.ndarray
+    """Approach of the next stop line ahead of the front (-1 if none)."""
+    next_stop_m: np.ndarray
+    """Its arc length, in the unwrapped frame of ``s_m``."""
+    box_ap: np.ndarray
+    """Approach whose stop line the front passed last (-1 if none)."""
+    box_stop_m: np.ndarray
+    """Its arc length, unwrapped."""
 
     @staticmethod
     def allocate(capacity: int) -> Movers:
-        ints = {"uid", "cw", "lane", "lane_from", "commit"}
+        ints = {"uid", "cw", "lane", "lane_from", "commit", "next_ap", "box_ap"}
         bools = {"active", "cyclist", "lc_on", "runner"}
         kwargs = {}
         for f in fields(Movers):
@@ -92,8 +104,15 @@ class Movers:
             kwargs[f.name] = _zeros(capacity, dtype)
         kwargs["uid"][:] = -1
         kwargs["commit"][:] = -1
+        kwargs["next_ap"][:] = -1
+        kwargs["box_ap"][:] = -1
         kwargs["force_until_s"][:] = -np.inf
-        kwargs["lc_len_m"][:] = 1.0
+        kwargs["next_stop_m"][:] = np.inf
+        kwargs["box_stop_m"][:] = -np.inf
+        kwargs["wrap_m"][:] = np.inf
+        for name in ("lc_len_m", "half_len_m", "width_m", "v0_mps", "headway_s", "a_max_mps2",
+                     "b_comf_mps2", "gap0_m", "b_max_mps2", "b_commit_mps2"):
+            kwargs[name][:] = 1.0  # harmless values for free slots (no 0/0 in the IDM)
         return Movers(**kwargs)
 
     @property
@@ -113,6 +132,8 @@ class Peds:
     d_m: np.ndarray
     direction: np.ndarray
     """+1 / -1: walking with / against the carriageway's ``s``; 0 standing."""
+    lane: np.ndarray
+    """Pedestrian lane across the sidewalk (see :meth:`Layout.walk_lane_d`)."""
     v_mps: np.ndarray
     v_des_mps: np.ndarray
     life: np.ndarray
@@ -123,16 +144,24 @@ class Peds:
     """True for a hazard pedestrian running across the road towards ``d < 0``."""
     start_s: np.ndarray
     """Time the hazard pedestrian starts to run."""
+    wrap_m: np.ndarray
+    """Lap length of the carriageway (``inf`` on open ones)."""
+    cross: np.ndarray
+    """Crosswalk the walker is on or walks towards next (-1 if none)."""
+    cross_in_m: np.ndarray
+    """That crosswalk's ``s_in`` in the unwrapped frame of ``s_m``."""
 
     @staticmethod
     def allocate(capacity: int) -> Peds:
-        ints = {"uid", "cw", "direction"}
+        ints = {"uid", "cw", "direction", "cross", "lane"}
         bools = {"active", "crossing_road"}
         kwargs = {}
         for f in fields(Peds):
             dtype = np.int64 if f.name in ints else bool if f.name in bools else np.float64
             kwargs[f.name] = _zeros(capacity, dtype)
         kwargs["uid"][:] = -1
+        kwargs["cross"][:] = -1
+        kwargs["wrap_m"][:] = np.inf
         return Peds(**kwargs)
 
     @property

@@ -38,7 +38,7 @@ def reverse_chain(rows: np.ndarray) -> np.ndarray:
     """The same chain traversed backwards, as :func:`chain` rows."""
     ends = _piece_end(rows)
     rev = []
-    for (length, kappa, *_), (xe, ye, he) in zip(rows[::-1], ends[::-1]):
+    for (length, kappa, *_), (xe, ye, he) in zip(rows[::-1], ends[::-1], strict=True):
         rev.append((length, -kappa, xe, ye, he + np.pi))
     return np.asarray(rev, dtype=np.float64)
 
@@ -76,6 +76,10 @@ class CurveSet:
     """(C,) float64: length for closed curves, ``inf`` for open ones (``np.mod`` divisor)."""
     piece_key: np.ndarray
     """(P,) float64: sorted ``curve * KEY + s0`` for ``searchsorted``."""
+    piece_next: np.ndarray
+    """(P,) int64: the piece after each one (wrapping on closed curves; itself at an open end)."""
+    piece_prev: np.ndarray
+    """(P,) int64: the piece before each one (likewise)."""
 
     @staticmethod
     def build(chains: list[np.ndarray], closed: list[bool]) -> CurveSet:
@@ -96,6 +100,7 @@ class CurveSet:
             closed=closed_a,
             wrap_m=np.where(closed_a, length, np.inf),
             piece_key=piece_curve * _KEY + piece_s0,
+            **_neighbour_pieces([len(r) for r in chains], closed),
         )
 
     def wrap(self, curve: np.ndarray, s_m: np.ndarray) -> np.ndarray:
@@ -122,6 +127,33 @@ class CurveSet:
         y = rows[..., 3] + u * np.sin(h0 + half) * sinc
         return x, y, h0 + kappa * u, kappa
 
+    def piece_of(self, curve: np.ndarray, s_mod: np.ndarray) -> np.ndarray:
+        """Piece index at already wrapped arc lengths."""
+        p = np.searchsorted(self.piece_key, curve * _KEY + s_mod, side="right") - 1
+        return np.maximum(p, 0)
+
+    def curvature(self, curve: np.ndarray, s_mod: np.ndarray) -> np.ndarray:
+        """Curvature at already wrapped arc lengths (cheap: no trigonometry)."""
+        return self.piece_rows[self.piece_of(curve, s_mod), 1]
+
+    def advance(self, piece: np.ndarray, s_m: np.ndarray, s_mod: np.ndarray, d_m: np.ndarray,
+                path_m: np.ndarray) -> np.ndarray:
+        """Arc length reached after moving ``path_m`` (signed) along the offset curve at ``d``,
+        from ``s`` (wrapped: ``s_mod``, in piece ``piece``).
+
+        Exact across one change of curvature (steps are much shorter than pieces), so moving at a
+        steady path speed stays steady where a straight meets an arc.
+        """
+        fwd = path_m >= 0
+        dist = np.abs(path_m)
+        start = self.piece_s0_m[piece]
+        room = np.where(fwd, start + self.piece_rows[piece, 0] - s_mod, s_mod - start)
+        stretch0 = 1.0 + self.piece_rows[piece, 1] * d_m
+        step = dist / stretch0
+        nxt = np.where(fwd, self.piece_next[piece], self.piece_prev[piece])
+        crossed = room + (dist - room * stretch0) / (1.0 + self.piece_rows[nxt, 1] * d_m)
+        return s_m + np.where(fwd, 1.0, -1.0) * np.where(step > room, crossed, step)
+
     def place(
         self, curve: np.ndarray, s_m: np.ndarray, d_m: np.ndarray | float
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -129,17 +161,22 @@ class CurveSet:
         x, y, h, _ = self.frame(curve, s_m)
         return x + d_m * np.sin(h), y - d_m * np.cos(h)
 
-    def sample(self, curve: int, s0_m: float, s1_m: float, step_m: float) -> np.ndarray:
-        """(n, 2) points from ``s0`` to ``s1`` (``s1 > s0``; wraps on closed curves) ~``step`` apart."""
-        n = max(2, int(np.ceil((s1_m - s0_m) / step_m)) + 1)
-        s = np.linspace(s0_m, s1_m, n)
-        return np.stack(self.frame(np.full(n, curve), s)[:2], axis=1)
-
     def project(self, curve: int, xy: tuple[float, float], step_m: float = 0.05) -> float:
-        """Arc length of the point of ``curve`` nearest to ``xy`` (dense search, world building only)."""
+        """Arc length of the point of ``curve`` nearest to ``xy`` (dense search: world building)."""
         s = np.arange(0.0, self.length_m[curve], step_m)
         x, y, _, _ = self.frame(np.full(s.shape, curve), s)
         return float(s[np.argmin((x - xy[0]) ** 2 + (y - xy[1]) ** 2)])
+
+
+def _neighbour_pieces(counts: list[int], closed: list[bool]) -> dict[str, np.ndarray]:
+    nxt, prv, first = [], [], 0
+    for n, ring in zip(counts, closed, strict=True):
+        idx = np.arange(first, first + n)
+        nxt.append(np.where(idx + 1 < first + n, idx + 1, first if ring else idx))
+        prv.append(np.where(idx - 1 >= first, idx - 1, first + n - 1 if ring else idx))
+        first += n
+    return dict(piece_next=np.concatenate(nxt).astype(np.int64),
+                piece_prev=np.concatenate(prv).astype(np.int64))
 
 
 def round_rect_sdf(

@@ -61,9 +61,9 @@ class SignalPlan:
 
 
 def plan_signals(n_intersections: int, rng: np.random.Generator) -> SignalPlan:
-    """Random but plausible timings: 18-30 s green on the major road, 12-22 s on the minor one."""
+    """Random but plausible timings: 25-40 s green on the major road, 10-18 s on the minor one."""
     green = np.stack(
-        [rng.uniform(18.0, 30.0, n_intersections), rng.uniform(12.0, 22.0, n_intersections)], axis=1
+        [rng.uniform(25.0, 40.0, n_intersections), rng.uniform(10.0, 18.0, n_intersections)], axis=1
     )
     plan = SignalPlan(green_s=green, offset_s=np.zeros(n_intersections))
     offset = rng.uniform(0.0, 1.0, n_intersections) * plan.cycle_s

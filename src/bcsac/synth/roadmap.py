@@ -41,7 +41,7 @@ def _lane_pieces(world: World, cw: int) -> list[tuple[float, float, int]]:
     pieces: list[tuple[float, float, int]] = []
     closed = bool(world.curves.closed[cw])
     cursor = float(conn_end[-1] - length) if closed else 0.0
-    for a, s0, s1 in zip(aps.tolist(), stop.tolist(), conn_end.tolist()):
+    for a, s0, s1 in zip(aps.tolist(), stop.tolist(), conn_end.tolist(), strict=True):
         pieces.append((cursor, s0, a))
         pieces.append((s0, s1, -2 - a))
         cursor = s1
@@ -66,7 +66,8 @@ def _lanes(world: World, step_m: float, feats: list, n_aps: int) -> np.ndarray:
                 s = np.linspace(s0, s1, max(2, int(np.ceil((s1 - s0) / step_m)) + 1))
                 xy = np.stack(world.curves.place(np.full(s.shape, cw), s, d), axis=1)
                 nxt = ids[(j + 1) % len(ids)] if (closed or j + 1 < len(ids)) else None
-                feats.append((ids[j], MapFeatureType.LANE_CENTERLINE, xy, [] if nxt is None else [nxt]))
+                succ = [] if nxt is None else [nxt]
+                feats.append((ids[j], MapFeatureType.LANE_CENTERLINE, xy, succ))
                 if ap >= 0:
                     incoming[ap, lane] = ids[j]
     return incoming
@@ -79,8 +80,8 @@ def _edge_runs(world: World, cw: int, step_m: float) -> list[np.ndarray]:
     s = np.linspace(0.0, length, max(2, int(np.ceil(length / step_m)) + 1))
     xy = np.stack(curves.place(np.full(s.shape, cw), s, hw), axis=1)
     others = sorted(set(world.cw_road.tolist()) - {int(world.cw_road[cw])})
-    f = np.min([road_distance(world.layout, r, xy) - hw for r in others] + [np.full(len(s), np.inf)],
-               axis=0)
+    dist = [road_distance(world.layout, r, xy) - hw for r in others]
+    f = np.min(dist + [np.full(len(s), np.inf)], axis=0)
     out = f > 0
     runs = []
     for a, b in _runs(out):
@@ -100,7 +101,8 @@ def _edge_runs(world: World, cw: int, step_m: float) -> list[np.ndarray]:
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+    starts, ends = np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()
+    return list(zip(starts, ends, strict=True))
 
 
 def _edges(world: World, step_m: float, feats: list) -> None:
@@ -121,7 +123,8 @@ def _crosswalks_and_stops(world: World, feats: list) -> None:
         feats.append((CROSSWALK_ID_BASE + x, MapFeatureType.CROSSWALK, xy, []))
     for a in range(len(world.ap_cw)):
         d = np.array([0.0, lay.n_lanes * lay.lane_w + lay.bike_w])
-        xy = np.stack(curves.place(np.full(2, world.ap_cw[a]), np.full(2, world.ap_s_stop[a]), d), 1)
+        s = np.full(2, world.ap_s_stop[a])
+        xy = np.stack(curves.place(np.full(2, world.ap_cw[a]), s, d), 1)
         feats.append((STOP_LINE_ID_BASE + a, MapFeatureType.STOP_LINE, xy, []))
 
 

@@ -72,7 +72,7 @@ class LaneTable:
         return row, self.rear_m[row] + np.where(wrap, lap, 0.0)
 
     def behind(self, group: np.ndarray, s_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Last entry strictly behind ``(group, s)``: ``(row, front_m)``, ``front = -inf`` if none."""
+        """Last entry strictly behind ``(group, s)``: ``(row, front_m)`` (``-inf`` if none)."""
         pos = np.searchsorted(self.key, group * GROUP_KEY + s_m, side="left") - 1
         hit = (pos >= 0) & (self.group[pos] == group)
         last = np.searchsorted(self.key, (group + 1) * GROUP_KEY, side="left") - 1

@@ -28,6 +28,8 @@ _ANTICIPATION_DECEL_MPS2 = 1.5
 """Deceleration the speed profiles use to slow down before curves."""
 PROFILE_STEP_M = 1.0
 """Grid spacing of the lane speed profiles."""
+WALK_LANE_M = 0.65
+"""Spacing of the pedestrian lanes on a sidewalk (pedestrian boxes are 0.6 m)."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,15 @@ class Layout:
     @property
     def walk_d_m(self) -> float:
         return self.half_width_m + 0.5 * self.walk_w
+
+    @property
+    def n_walk_lanes(self) -> int:
+        """Pedestrian "lanes" across a sidewalk (so pedestrians can follow without overlapping)."""
+        return max(3, int(self.walk_w / WALK_LANE_M))
+
+    def walk_lane_d(self, lane: np.ndarray) -> np.ndarray:
+        """Lateral offset of pedestrian lane centres (lane 0 at the kerb)."""
+        return self.walk_d_m + (np.asarray(lane) - 0.5 * (self.n_walk_lanes - 1)) * WALK_LANE_M
 
 
 def layout_of(cfg: SynthConfig) -> Layout:
@@ -128,8 +139,9 @@ class SortedTable:
     """(C,) float64: curve length if closed, else ``inf``."""
 
     @staticmethod
-    def build(curve: np.ndarray, s_m: np.ndarray, wrap_m: np.ndarray) -> tuple[SortedTable, np.ndarray]:
-        """The table and the permutation that sorted the inputs (``table row i = input order[i]``)."""
+    def build(curve: np.ndarray, s_m: np.ndarray, wrap_m: np.ndarray,
+              ) -> tuple[SortedTable, np.ndarray]:
+        """The table and the permutation that sorted the inputs (row ``i`` is ``order[i]``)."""
         curve = np.asarray(curve, dtype=np.int64)
         key = curve * _KEY + np.asarray(s_m, dtype=np.float64)
         order = np.argsort(key, kind="stable")
@@ -138,6 +150,18 @@ class SortedTable:
         first = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
         table = SortedTable(curve[order], np.asarray(s_m)[order], key[order], first, count, wrap_m)
         return table, order
+
+    def successors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R,) next row on the same curve (wrapping on closed curves, else -1) and the arc
+        length from each row to it."""
+        rows = np.arange(len(self.key))
+        last = rows == (self.first + self.count - 1)[self.curve]
+        lap = self.wrap_m[self.curve]
+        closed = np.isfinite(lap)
+        nxt = np.where(last, np.where(closed, self.first[self.curve], -1), rows + 1)
+        s_next = np.append(self.s_m, np.nan)[nxt]
+        ds = np.where(last, np.where(closed, s_next + lap - self.s_m, np.inf), s_next - self.s_m)
+        return nxt, ds
 
     def around(self, curve: np.ndarray, s_m: np.ndarray) -> tuple[np.ndarray, ...]:
         """Next row at or after ``s`` and previous row before it.
@@ -173,7 +197,7 @@ class World:
     cw_road: np.ndarray
     """(C,) int64: road of each carriageway (0 ring, 1 x-road, 2 y-road)."""
     cw_opposite: np.ndarray
-    """(C,) int64: the other carriageway of the same road (``s_opp = length - s``, ``d_opp = -d``)."""
+    """(C,) int64: the other carriageway of the road (``s_opp = length - s``, ``d_opp = -d``)."""
     inter_xy: np.ndarray
     """(I, 2) float64: intersection centres."""
     inter_roads: np.ndarray
@@ -200,6 +224,10 @@ class World:
     """Stop lines: row ``i`` is approach ``stop_ap[i]``."""
     stop_ap: np.ndarray
     """(A,) int64."""
+    ap_follow: np.ndarray
+    """(A,) int64: next approach along the same carriageway (-1 at the end of an open one)."""
+    ap_follow_m: np.ndarray
+    """(A,) float64: arc length from this stop line to that one."""
     cr_cw: np.ndarray
     """(X,) int64: carriageway whose right sidewalk crosses another road."""
     cr_s_in: np.ndarray
@@ -222,10 +250,27 @@ class World:
     """Crossings by ``s_in``: row ``i`` is crossing ``crossing_row[i]``."""
     crossing_row: np.ndarray
     """(X,) int64."""
+    cr_next: np.ndarray
+    """(X,) int64: next crossing along the same sidewalk (increasing ``s``), -1 if none."""
+    cr_next_m: np.ndarray
+    """(X,) float64: ``s_in`` distance to it."""
+    cr_prev: np.ndarray
+    """(X,) int64: previous crossing along the same sidewalk, -1 if none."""
+    cr_prev_m: np.ndarray
+    """(X,) float64: ``s_in`` distance back to it."""
     profile: np.ndarray
     """(G,) float64: comfortable speed limit on a 1 m grid, all (carriageway, lane) concatenated."""
     profile_offset: np.ndarray
-    """(C * (n_lanes + 1),) int64: start of each (carriageway, lane) profile, lane ``n`` bike lane."""
+    """(C * (n_lanes + 1),) int64: start of each (carriageway, lane) profile (lane n: bike)."""
+    lane_d_table: np.ndarray
+    """(n_lanes + 1,) float64: lateral offset of each lane centre (last: bike lane)."""
+    walk_group_wrap_m: np.ndarray
+    """(C * n_walk_lanes,) lap length of each pedestrian-lane group."""
+    kind_group_wrap_m: np.ndarray
+    """(3 * (C * (n_lanes + 1) + 1),) lap length of each lane group of the combined lane table."""
+    ap_box_len_m: np.ndarray
+    """(A + 1,) float64: from the stop line to where the crossing road's surface ends (the extra
+    last entry makes index -1, "no approach", safe)."""
 
     @property
     def n_cw(self) -> int:
@@ -244,7 +289,7 @@ class World:
     def speed_limit(self, cw: np.ndarray, lane: np.ndarray, s_mod: np.ndarray) -> np.ndarray:
         """Comfortable speed (curves ahead) at wrapped arc length ``s_mod`` of lane ``lane``."""
         base = self.profile_offset[cw * (self.layout.n_lanes + 1) + lane]
-        return self.profile[base + np.clip(s_mod / PROFILE_STEP_M, 0, None).astype(np.int64)]
+        return self.profile[base + np.maximum(s_mod / PROFILE_STEP_M, 0.0).astype(np.int64)]
 
 
 def _ring_chain(lay: Layout) -> np.ndarray:
@@ -280,11 +325,12 @@ def _intersections(lay: Layout) -> tuple[np.ndarray, np.ndarray]:
     if lay.cross_roads >= 2:
         xy += [(0.0, lay.ring_y), (0.0, -lay.ring_y), (0.0, 0.0)]
         roads += [(0, 2), (0, 2), (1, 2)]
-    return np.asarray(xy, dtype=np.float64).reshape(-1, 2), np.asarray(roads, np.int64).reshape(-1, 2)
+    xy_a = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    return xy_a, np.asarray(roads, np.int64).reshape(-1, 2)
 
 
 def _cross_map(curves: CurveSet, cw: int, s_ref: float, cw2: int, s2_ref: float) -> np.ndarray:
-    """(2, 2) M with ``(s', d') = (s2_ref, 0) + M @ (s - s_ref, d)`` where both curves are straight."""
+    """(2, 2) M with ``(s', d') = (s2_ref, 0) + M @ (s - s_ref, d)`` (both curves straight)."""
     h1 = float(curves.frame(np.array(cw), np.array(s_ref))[2])
     h2 = float(curves.frame(np.array(cw2), np.array(s2_ref))[2])
     t1, n1 = np.array([np.cos(h1), np.sin(h1)]), np.array([np.sin(h1), -np.cos(h1)])
@@ -292,35 +338,46 @@ def _cross_map(curves: CurveSet, cw: int, s_ref: float, cw2: int, s2_ref: float)
     return np.array([[t1 @ t2, n1 @ t2], [t1 @ n2, n1 @ n2]])
 
 
+_EMPTY_ROWS = dict(cw=(0,), inter=(0,), phase=(0,), s_x=(0,), ccw=(0, 2), cs0=(0, 2),
+                   m=(0, 2, 2, 2))
+"""Shapes of the approach / crossing tables when there are no intersections."""
+
+
+def _stack_rows(rows: dict[str, list]) -> dict[str, np.ndarray]:
+    """Row lists to arrays (empty arrays of the right shapes when there are no rows)."""
+    return {k: np.asarray(v) if v else np.zeros(_EMPTY_ROWS.get(k, (0,))) for k, v in rows.items()}
+
+
+def _approach_row(curves: CurveSet, cw: int, xy: np.ndarray, crossing: np.ndarray) -> tuple:
+    """``(s_x, crossing s0 (2,), maps (2, 2, 2))`` of carriageway ``cw`` at intersection ``xy``."""
+    s_x = curves.project(cw, (xy[0], xy[1]))
+    cs0 = [curves.project(int(c), (xy[0], xy[1])) for c in crossing]
+    maps = [_cross_map(curves, cw, s_x, int(c), s) for c, s in zip(crossing, cs0, strict=True)]
+    return s_x, cs0, maps
+
+
 def _approaches(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
                 inter_roads: np.ndarray) -> dict[str, np.ndarray]:
-    rows: dict[str, list] = {k: [] for k in ("cw", "inter", "phase", "s_x", "ccw", "cs0", "m")}
-    for i, (xy, roads) in enumerate(zip(inter_xy, inter_roads)):
+    rows: dict[str, list] = {k: [] for k in _EMPTY_ROWS}
+    for i, (xy, roads) in enumerate(zip(inter_xy, inter_roads, strict=True)):
         for phase, road in enumerate(roads):
-            other = roads[1 - phase]
-            for cw in np.flatnonzero(cw_road == road):
-                s_x = curves.project(int(cw), (xy[0], xy[1]))
-                ccw = np.flatnonzero(cw_road == other)
-                cs0 = [curves.project(int(c), (xy[0], xy[1])) for c in ccw]
-                rows["cw"].append(cw)
-                rows["inter"].append(i)
-                rows["phase"].append(phase)
-                rows["s_x"].append(s_x)
-                rows["ccw"].append(ccw)
-                rows["cs0"].append(cs0)
-                rows["m"].append([_cross_map(curves, int(cw), s_x, int(c), s) for c, s in zip(ccw, cs0)])
-    out = {k: np.asarray(v) for k, v in rows.items()}
-    if not rows["cw"]:
-        out.update(cw=np.zeros(0, np.int64), inter=np.zeros(0, np.int64), phase=np.zeros(0, np.int64),
-                   s_x=np.zeros(0), ccw=np.zeros((0, 2), np.int64), cs0=np.zeros((0, 2)),
-                   m=np.zeros((0, 2, 2, 2)))
+            crossing = np.flatnonzero(cw_road == roads[1 - phase])
+            for cw in np.flatnonzero(cw_road == road).tolist():
+                s_x, cs0, maps = _approach_row(curves, cw, xy, crossing)
+                for key, value in zip(("cw", "inter", "phase", "s_x", "ccw", "cs0", "m"),
+                                      (cw, i, phase, s_x, crossing, cs0, maps), strict=True):
+                    rows[key].append(value)
+    out = _stack_rows(rows)
+    for key in ("cw", "inter", "phase", "ccw"):
+        out[key] = out[key].astype(np.int64)
     return out
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open index ranges ``[a, b)`` where ``mask`` is True."""
     edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+    starts, ends = np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()
+    return list(zip(starts, ends, strict=True))
 
 
 def _sidewalk_crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray,
@@ -340,42 +397,34 @@ def _sidewalk_crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray,
 
 def _crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
                inter_roads: np.ndarray) -> dict[str, np.ndarray]:
-    rows: dict[str, list] = {k: [] for k in ("cw", "s_in", "s_out", "inter", "phase", "ccw", "cs0",
-                                              "m", "s_mid")}
+    keys = ("cw", "s_in", "s_out", "inter", "phase", "ccw", "cs0", "m", "s_mid")
+    rows: dict[str, list] = {k: [] for k in keys}
     for cw, s_in, s_out, road in _sidewalk_crossings(lay, curves, cw_road, inter_xy):
         s_mid = 0.5 * (s_in + s_out)
         mid = np.stack(curves.place(np.array(cw), np.array(s_mid), lay.walk_d_m))
         inter = int(np.argmin(np.linalg.norm(inter_xy - mid, axis=1)))
-        center = inter_xy[inter]
-        ccw = np.flatnonzero(cw_road == road)
-        cs0 = [curves.project(int(c), (center[0], center[1])) for c in ccw]
-        rows["cw"].append(cw)
-        rows["s_in"].append(s_in)
-        rows["s_out"].append(s_out)
-        rows["inter"].append(inter)
-        rows["phase"].append(int(np.flatnonzero(inter_roads[inter] == cw_road[cw])[0]))
-        rows["ccw"].append(ccw)
-        rows["cs0"].append(cs0)
-        rows["m"].append([_cross_map(curves, cw, s_mid, int(c), s) for c, s in zip(ccw, cs0)])
-        rows["s_mid"].append(s_mid)
-    out = {k: np.asarray(v) for k, v in rows.items()}
-    if not rows["cw"]:
-        out.update(cw=np.zeros(0, np.int64), s_in=np.zeros(0), s_out=np.zeros(0),
-                   inter=np.zeros(0, np.int64), phase=np.zeros(0, np.int64),
-                   ccw=np.zeros((0, 2), np.int64), cs0=np.zeros((0, 2)), m=np.zeros((0, 2, 2, 2)),
-                   s_mid=np.zeros(0))
+        crossed = np.flatnonzero(cw_road == road)
+        _, cs0, _ = _approach_row(curves, int(crossed[0]), inter_xy[inter], crossed)
+        maps = [_cross_map(curves, cw, s_mid, int(c), s) for c, s in zip(crossed, cs0, strict=True)]
+        phase = int(np.flatnonzero(inter_roads[inter] == cw_road[cw])[0])
+        for key, value in zip(keys, (cw, s_in, s_out, inter, phase, crossed, cs0, maps, s_mid),
+                              strict=True):
+            rows[key].append(value)
+    out = _stack_rows(rows)
+    for key in ("cw", "inter", "phase", "ccw"):
+        out[key] = out[key].astype(np.int64)
     return out
 
 
 def _lane_profile(curves: CurveSet, cw: int, d_m: float) -> np.ndarray:
-    """Comfortable speed on a 1 m grid along one lane: curve speed, with braking room before curves."""
+    """Comfortable speed on a 1 m grid along one lane: curve speed, with braking room before it."""
     length = float(curves.length_m[cw])
     s = np.arange(0.0, length + 2 * PROFILE_STEP_M, PROFILE_STEP_M)
     limit = np.full(s.shape, 30.0)
     mask = curves.piece_curve == cw
     rows, s0 = curves.piece_rows[mask], curves.piece_s0_m[mask]
     laps = [0.0, length] if curves.closed[cw] else [0.0]
-    for (plen, kappa, *_), start in zip(rows, s0):
+    for (plen, kappa, *_), start in zip(rows, s0, strict=True):
         if kappa == 0.0:
             continue
         v_curve = np.sqrt(_LAT_ACCEL_MPS2 / abs(kappa / (1.0 + kappa * d_m)))
@@ -398,33 +447,84 @@ def _profiles(lay: Layout, curves: CurveSet) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(parts), np.asarray(offsets, dtype=np.int64)
 
 
+def _chain_order(table: SortedTable, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Successor (in original indices) and distance to it of every input of ``table``."""
+    nxt_row, ds = table.successors()
+    n = len(order)
+    nxt = np.full(n, -1, np.int64)
+    dist = np.full(n, np.inf)
+    nxt[order] = np.where(nxt_row >= 0, order[np.maximum(nxt_row, 0)], -1)
+    dist[order] = ds
+    return nxt, dist
+
+
+def _reverse_order(nxt: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    prev = np.full(len(nxt), -1, np.int64)
+    prev_dist = np.full(len(nxt), np.inf)
+    has = nxt >= 0
+    prev[nxt[has]] = np.flatnonzero(has)
+    prev_dist[nxt[has]] = dist[has]
+    return prev, prev_dist
+
+
 def build_world(cfg: SynthConfig) -> World:
     """The road network a config describes (cached: every log of a config shares it)."""
     return _build_world(layout_of(cfg))
+
+
+def _pad(a: np.ndarray, value: float) -> np.ndarray:
+    """``a`` with one extra trailing entry, so that clipped or -1 look-ups stay in bounds."""
+    return np.append(a, value).astype(a.dtype if a.size else type(value))
+
+
+def _approach_fields(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
+                     inter_roads: np.ndarray) -> dict:
+    ap = _approaches(lay, curves, cw_road, inter_xy, inter_roads)
+    stop_back = lay.half_width_m + lay.walk_w + 1.0
+    s_stop = (ap["s_x"] - stop_back).astype(np.float64)
+    stops, stop_order = SortedTable.build(ap["cw"], curves.wrap(ap["cw"], s_stop), curves.wrap_m)
+    ap_follow, ap_follow_m = _chain_order(stops, stop_order)
+    return dict(
+        ap_cw=ap["cw"].astype(np.int64), ap_inter=ap["inter"].astype(np.int64),
+        ap_phase=ap["phase"].astype(np.int64), ap_s_x=ap["s_x"].astype(np.float64),
+        ap_s_stop=s_stop, ap_s_exit=(ap["s_x"] + lay.half_width_m).astype(np.float64),
+        ap_cross_cw=ap["ccw"].astype(np.int64), ap_cross_s0=ap["cs0"].astype(np.float64),
+        ap_cross_m=ap["m"].astype(np.float64), stops=stops,
+        stop_ap=_pad(stop_order.astype(np.int64), -1), ap_follow=ap_follow, ap_follow_m=ap_follow_m,
+        ap_box_len_m=np.full(len(s_stop) + 1, lay.half_width_m + stop_back),
+    )
+
+
+def _crossing_fields(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
+                     inter_roads: np.ndarray) -> dict:
+    cr = _crossings(lay, curves, cw_road, inter_xy, inter_roads)
+    crossings, cr_order = SortedTable.build(cr["cw"], cr["s_in"], curves.wrap_m)
+    cr_next, cr_next_m = _chain_order(crossings, cr_order)
+    cr_prev, cr_prev_m = _reverse_order(cr_next, cr_next_m)
+    return dict(
+        cr_cw=cr["cw"].astype(np.int64), cr_s_in=_pad(cr["s_in"].astype(np.float64), 0.0),
+        cr_s_out=_pad(cr["s_out"].astype(np.float64), 0.0),
+        cr_inter=_pad(cr["inter"].astype(np.int64), 0),
+        cr_phase=_pad(cr["phase"].astype(np.int64), 0),
+        cr_cross_cw=cr["ccw"].astype(np.int64), cr_cross_s0=cr["cs0"].astype(np.float64),
+        cr_cross_m=cr["m"].astype(np.float64), cr_s_mid=_pad(cr["s_mid"].astype(np.float64), 0.0),
+        crossings=crossings, crossing_row=_pad(cr_order.astype(np.int64), -1),
+        cr_next=_pad(cr_next, -1), cr_next_m=_pad(cr_next_m, np.inf), cr_prev=_pad(cr_prev, -1),
+        cr_prev_m=_pad(cr_prev_m, np.inf),
+    )
 
 
 @functools.lru_cache(maxsize=8)
 def _build_world(lay: Layout) -> World:
     curves, cw_road, opposite = _carriageways(lay)
     inter_xy, inter_roads = _intersections(lay)
-    ap = _approaches(lay, curves, cw_road, inter_xy, inter_roads)
-    stop_back = lay.half_width_m + lay.walk_w + 1.0
-    s_stop = ap["s_x"] - stop_back
-    stops, stop_order = SortedTable.build(ap["cw"], curves.wrap(ap["cw"], s_stop), curves.wrap_m)
-    cr = _crossings(lay, curves, cw_road, inter_xy, inter_roads)
-    crossings, cr_order = SortedTable.build(cr["cw"], cr["s_in"], curves.wrap_m)
     profile, profile_offset = _profiles(lay, curves)
     return World(
         layout=lay, curves=curves, cw_road=cw_road, cw_opposite=opposite, inter_xy=inter_xy,
-        inter_roads=inter_roads, ap_cw=ap["cw"].astype(np.int64), ap_inter=ap["inter"].astype(np.int64),
-        ap_phase=ap["phase"].astype(np.int64), ap_s_x=ap["s_x"].astype(np.float64),
-        ap_s_stop=s_stop.astype(np.float64), ap_s_exit=(ap["s_x"] + lay.half_width_m).astype(np.float64),
-        ap_cross_cw=ap["ccw"].astype(np.int64), ap_cross_s0=ap["cs0"].astype(np.float64),
-        ap_cross_m=ap["m"].astype(np.float64), stops=stops, stop_ap=stop_order.astype(np.int64),
-        cr_cw=cr["cw"].astype(np.int64), cr_s_in=cr["s_in"].astype(np.float64),
-        cr_s_out=cr["s_out"].astype(np.float64), cr_inter=cr["inter"].astype(np.int64),
-        cr_phase=cr["phase"].astype(np.int64), cr_cross_cw=cr["ccw"].astype(np.int64),
-        cr_cross_s0=cr["cs0"].astype(np.float64), cr_cross_m=cr["m"].astype(np.float64),
-        cr_s_mid=cr["s_mid"].astype(np.float64), crossings=crossings,
-        crossing_row=cr_order.astype(np.int64), profile=profile, profile_offset=profile_offset,
+        inter_roads=inter_roads, profile=profile, profile_offset=profile_offset,
+        lane_d_table=lay.lane_d(np.arange(lay.n_lanes + 1)).astype(np.float64),
+        walk_group_wrap_m=np.repeat(curves.wrap_m, lay.n_walk_lanes),
+        kind_group_wrap_m=np.tile(np.append(np.repeat(curves.wrap_m, lay.n_lanes + 1), np.inf), 3),
+        **_approach_fields(lay, curves, cw_road, inter_xy, inter_roads),
+        **_crossing_fields(lay, curves, cw_road, inter_xy, inter_roads),
     )
