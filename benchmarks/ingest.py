@@ -3,7 +3,7 @@
 Generates a synthetic corpus (>= 500 segments, 64 agents each) in bcsac MCAP and in bcsac Parquet,
 then, in this one process and on the same files:
 
-* floor   : read every file with the mcap stream reader / pyarrow and decode every message, nothing else;
+* floor   : read every file with the mcap stream reader / pyarrow, decode every message, no more;
 * ingest  : ``bcsac.ingest.pipeline.ingest`` with ``workers=1`` -> segments/s and ratio ingest/floor
             (target <= 3x);
 * workers : the same ingest with ``workers=2`` -> speed-up (target >= 1.6x);
@@ -74,7 +74,9 @@ def peak_rss_mb(src: Path, scratch: Path, workers: int) -> float:
     shutil.rmtree(out, ignore_errors=True)
     res = subprocess.run(
         [sys.executable, "-c", RSS_SNIPPET, str(src), str(out), str(workers)],
-        check=True, capture_output=True, text=True,
+        check=True,
+        capture_output=True,
+        text=True,
     )
     shutil.rmtree(out, ignore_errors=True)
     return float(res.stdout.strip().splitlines()[-1])
@@ -84,7 +86,9 @@ def median(fn, reps: int) -> float:  # type: ignore[no-untyped-def]
     return statistics.median(fn() for _ in range(reps))
 
 
-def bench_format(fmt: str, args: argparse.Namespace, cache: Path, scratch: Path) -> dict[str, float]:
+def bench_format(
+    fmt: str, args: argparse.Namespace, cache: Path, scratch: Path
+) -> dict[str, float]:
     big = make_corpus(cache, fmt, args.logs, args.minutes, args.seed)
     small = make_corpus(cache, fmt, max(args.logs // 2, 1), args.minutes, args.seed)
     size_mb = sum(p.stat().st_size for p in big.rglob("*") if p.is_file()) / 2**20
@@ -111,8 +115,12 @@ def bench_format(fmt: str, args: argparse.Namespace, cache: Path, scratch: Path)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--logs", type=int, default=10, help="logs in the big corpus (the small has half)")
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--logs", type=int, default=10, help="logs in the big corpus (the small has half)"
+    )
     p.add_argument("--minutes", type=float, default=8.5, help="minutes per log")
     p.add_argument("--reps", type=int, default=3, help="repetitions; medians are reported")
     p.add_argument("--seed", type=int, default=0)

@@ -20,7 +20,9 @@ def logs_dir(tmp_path: Path) -> Path:
     root = tmp_path / "logs"
     root.mkdir()
     for i in range(3):
-        write_mcap(make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=30.0), root / f"L{i}.mcap")
+        write_mcap(
+            make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=30.0), root / f"L{i}.mcap"
+        )
     (root / "junk.bin").write_bytes(b"\x00\x01 not a log")
     return root
 
@@ -44,20 +46,28 @@ def test_ingest_info_validate_json(logs_dir: Path, tmp_path: Path) -> None:
     assert info["rejects"][0]["path"] == "junk.bin"
     check = runner.invoke(app, ["validate", str(ds), "--json"])
     assert check.exit_code == 0 and json.loads(check.stdout)["ok"] is True
-    again = json.loads(runner.invoke(app, ["ingest", str(logs_dir), "--out", str(ds), "--json"]).stdout)
+    again = json.loads(
+        runner.invoke(app, ["ingest", str(logs_dir), "--out", str(ds), "--json"]).stdout
+    )
     assert again["up_to_date"] is True
 
 
 def test_ingest_strict_exits_1_on_rejects(logs_dir: Path, tmp_path: Path) -> None:
-    result = runner.invoke(app, ["ingest", str(logs_dir), "--out", str(tmp_path / "ds"), "--strict"])
+    result = runner.invoke(
+        app, ["ingest", str(logs_dir), "--out", str(tmp_path / "ds"), "--strict"]
+    )
     assert result.exit_code == 1
     assert "junk.bin" in result.output
 
 
 def test_ingest_set_override_and_bad_field(logs_dir: Path, tmp_path: Path) -> None:
-    ok = runner.invoke(app, ["ingest", str(logs_dir), "-o", str(tmp_path / "a"), "--set", "max_agents=2"])
+    ok = runner.invoke(
+        app, ["ingest", str(logs_dir), "-o", str(tmp_path / "a"), "--set", "max_agents=2"]
+    )
     assert ok.exit_code == 0, ok.output
-    bad = runner.invoke(app, ["ingest", str(logs_dir), "-o", str(tmp_path / "b"), "--set", "nope=1"])
+    bad = runner.invoke(
+        app, ["ingest", str(logs_dir), "-o", str(tmp_path / "b"), "--set", "nope=1"]
+    )
     assert bad.exit_code == 2 and "no field 'nope'" in bad.output
 
 
@@ -65,7 +75,9 @@ def test_ingest_config_file(logs_dir: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "bcsac.toml"
     cfg.write_text("[ingest]\nmax_agents = 3\nstride_steps = 75\n")
     ds = tmp_path / "ds"
-    result = runner.invoke(app, ["ingest", str(logs_dir), "-o", str(ds), "--config", str(cfg), "--json"])
+    result = runner.invoke(
+        app, ["ingest", str(logs_dir), "-o", str(ds), "--config", str(cfg), "--json"]
+    )
     assert result.exit_code == 0, result.output
     assert sum(json.loads(result.stdout)["segments"].values()) == 3 * 5
 

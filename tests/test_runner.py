@@ -32,7 +32,9 @@ def test_unknown_engine_is_refused() -> None:
 def _corpus(root: Path) -> Path:
     root.mkdir()
     for i in range(4):
-        write_mcap(make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=21.0), root / f"{i}.mcap")
+        write_mcap(
+            make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=21.0), root / f"{i}.mcap"
+        )
     return root
 
 

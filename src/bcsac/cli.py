@@ -10,7 +10,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
-from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from bcsac import __version__, config
@@ -30,7 +30,8 @@ console = Console(stderr=True, soft_wrap=True)
 out_console = Console()
 
 ConfigOpt = Annotated[
-    Path | None, typer.Option("--config", help="TOML file; its [ingest] / [synth] table sets fields.")
+    Path | None,
+    typer.Option("--config", help="TOML file; its [ingest] / [synth] table sets fields."),
 ]
 SetOpt = Annotated[
     list[str] | None,
@@ -98,20 +99,26 @@ def synth(
     cfg = config.replace_from(cfg, [f"{k}={v}" for k, v in extra.items()] + (overrides or []))
     with _progress() as progress:
         task = progress.add_task("synth", total=cfg.num_logs)
-        files = write_corpus(out, cfg, fmt, lambda done, total: progress.update(task, completed=done))
+        files = write_corpus(
+            out, cfg, fmt, lambda done, total: progress.update(task, completed=done)
+        )
     console.print(f"wrote {len(files)} file(s) for {cfg.num_logs} log(s) under {out}")
 
 
 @app.command()
 def ingest(
-    logs: Annotated[Path, typer.Argument(help="A log file or a folder tree of logs (any mix of formats).")],
+    logs: Annotated[
+        Path, typer.Argument(help="A log file or a folder tree of logs (any mix of formats).")
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to create.")],
     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
     engine: Annotated[str, typer.Option("--engine", help="local or ray.")] = "local",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace an existing dataset made differently.")
     ] = False,
-    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 if any input is rejected.")] = False,
+    strict: Annotated[
+        bool, typer.Option("--strict", help="Exit 1 if any input is rejected.")
+    ] = False,
     cfg_file: ConfigOpt = None,
     overrides: SetOpt = None,
     as_json: JsonOpt = False,
@@ -140,7 +147,12 @@ def ingest(
 
         try:
             report = run_ingest(
-                logs, out, cfg, workers=workers, engine=engine, overwrite=overwrite,
+                logs,
+                out,
+                cfg,
+                workers=workers,
+                engine=engine,
+                overwrite=overwrite,
                 on_progress=on_progress,
             )
         except (FileExistsError, ValueError) as exc:
@@ -205,12 +217,21 @@ def info(
     if as_json:
         out_console.print_json(json.dumps(data))
         return
-    table = Table(title=f"dataset {ds}  (bcsac {data['bcsac_version']}, config {data['config_hash']})")
+    table = Table(
+        title=f"dataset {ds}  (bcsac {data['bcsac_version']}, config {data['config_hash']})"
+    )
     for col in ("split", "segments", "hours", "logs", "vehicle-days", "agents mean", "agents max"):
         table.add_column(col, justify="right" if col != "split" else "left")
     for split, s in data["splits"].items():
-        table.add_row(split, str(s["segments"]), f"{s['hours']:.3f}", str(s["logs"]),
-                      str(s["vehicle_days"]), f"{s['agents_mean']:.1f}", str(s["agents_max"]))
+        table.add_row(
+            split,
+            str(s["segments"]),
+            f"{s['hours']:.3f}",
+            str(s["logs"]),
+            str(s["vehicle_days"]),
+            f"{s['agents_mean']:.1f}",
+            str(s["agents_max"]),
+        )
     out_console.print(table)
     tables = Table(title="tables (rows)")
     tables.add_column("table")
@@ -228,7 +249,7 @@ def validate(
     ds: Annotated[Path, typer.Argument(help="A dataset folder.")],
     as_json: JsonOpt = False,
 ) -> None:
-    """Check schemas, checksums, NaNs at valid steps, ego validity and split leakage. Exit 1 on problems.
+    """Check schemas, checksums, NaNs, ego validity and split leakage; exit 1 on problems.
 
     Example:  bcsac validate ds/
     """

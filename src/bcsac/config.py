@@ -9,6 +9,7 @@ stable hash that every manifest records.
 from __future__ import annotations
 
 import ast
+import contextlib
 import dataclasses
 import hashlib
 import inspect
@@ -43,10 +44,8 @@ def _coerce(cls: type, name: str, value: Any) -> Any:
         raise KeyError(f"{cls.__name__} has no field {name!r}; known fields: {known}")
     current_default = fields[name].default
     if isinstance(value, str) and not isinstance(current_default, str):
-        try:
+        with contextlib.suppress(ValueError, SyntaxError):
             value = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            pass
     if isinstance(current_default, float) and isinstance(value, int):
         value = float(value)
     if isinstance(current_default, tuple) and isinstance(value, list):
@@ -61,7 +60,7 @@ def from_mapping(cls: type[C], data: dict[str, Any]) -> C:
 
 
 def load(cls: type[C], path: Path | None, table: str | None = None) -> C:
-    """Read ``cls`` from a TOML file (optionally one ``[table]`` of it); defaults when ``path`` is None."""
+    """Read ``cls`` from a TOML file (optionally one ``[table]``); defaults if ``path`` is None."""
     if path is None:
         return cls()
     data = tomllib.loads(Path(path).read_text())
@@ -89,7 +88,7 @@ def field_docs(cls: type) -> dict[str, str]:
     tree = ast.parse(source.lstrip() if source[0].isspace() else source)
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for prev, node in zip(body, body[1:]):
+    for prev, node in zip(body, body[1:], strict=False):
         if (
             isinstance(prev, ast.AnnAssign)
             and isinstance(prev.target, ast.Name)

@@ -77,7 +77,7 @@ DEFAULT_BOX_SIZE_M: dict[AgentType, tuple[float, float]] = {
     AgentType.CYCLIST: (1.8, 0.7),
     AgentType.OTHER: (1.0, 1.0),
 }
-"""(length_m, width_m) used where a source has no box sizes (Argoverse 2); ``size_default`` marks them."""
+"""(length_m, width_m) where a source has no box sizes (Argoverse 2); see ``size_default``."""
 
 
 def enum_names(kind: type[enum.IntEnum]) -> list[str]:
@@ -103,7 +103,7 @@ class RawTracks:
     """
 
     track_id: np.ndarray
-    """(T,) str: the source's id of each track; the ego's is ``"ego"`` unless the source names it."""
+    """(T,) str: the source's id of each track (the ego's is ``"ego"`` unless the source says)."""
     track_type: np.ndarray
     """(T,) int8: :class:`AgentType` of each track."""
     is_ego: np.ndarray

@@ -26,7 +26,9 @@ def ds(tmp_path: Path) -> Path:
     src = tmp_path / "in"
     src.mkdir()
     for i in range(4):
-        write_mcap(make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=21.0), src / f"{i}.mcap")
+        write_mcap(
+            make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=21.0), src / f"{i}.mcap"
+        )
     ingest(src, tmp_path / "ds")
     return tmp_path / "ds"
 
@@ -35,8 +37,15 @@ def _register(ds: Path, table: str, split: str, path: Path) -> None:
     manifest = read_manifest(ds)
     rel = path.relative_to(ds).as_posix()
     files = [f for f in manifest["tables"][table]["files"] if f["path"] != rel]
-    files.append({"path": rel, "split": split, "rows": pq.read_metadata(path).num_rows,
-                  "bytes": path.stat().st_size, "sha256": sha256_file(path)})
+    files.append(
+        {
+            "path": rel,
+            "split": split,
+            "rows": pq.read_metadata(path).num_rows,
+            "bytes": path.stat().st_size,
+            "sha256": sha256_file(path),
+        }
+    )
     manifest["tables"][table]["files"] = files
     (ds / "manifest.json").write_text(json.dumps(manifest))
 
@@ -61,7 +70,9 @@ def test_nan_at_a_valid_step_is_reported(ds: Path) -> None:
     flat = x.values.to_numpy().copy()
     flat[3] = np.nan
     bad = pa.ListArray.from_arrays(x.offsets, pa.array(flat))
-    pq.write_table(t.set_column(t.schema.get_field_index("x_m"), AGENTS_SCHEMA.field("x_m"), bad), part)
+    pq.write_table(
+        t.set_column(t.schema.get_field_index("x_m"), AGENTS_SCHEMA.field("x_m"), bad), part
+    )
     _register(ds, "agents", "train", part)
     assert any("NaN" in p for p in validate_dataset(ds))
 
@@ -84,5 +95,7 @@ def test_load_segments_shapes_and_masks(ds: Path) -> None:
     assert seg.route_xy.shape[0] == s and seg.route_valid[:, :151].all()
     assert seg.map_valid.any()
     ego_from_parquet = pq.read_table(next((ds / "agents" / "split=train").glob("*.parquet")))
-    first = ego_from_parquet.filter(pc.equal(ego_from_parquet["agent_index"], 0)).sort_by("segment_id")
+    first = ego_from_parquet.filter(pc.equal(ego_from_parquet["agent_index"], 0)).sort_by(
+        "segment_id"
+    )
     np.testing.assert_array_equal(seg.x_m[0, 0], np.asarray(first["x_m"][0].as_py()))

@@ -29,7 +29,9 @@ def test_av2_sample_one_segment_within_1cm_of_source(av2_dir: Path, tmp_path: Pa
     inside = t_src <= t_seg[-1] + 1e-9
     x = interpolate_track(t_seg, seg.x_m[0, 0], t_src[inside])
     y = interpolate_track(t_seg, seg.y_m[0, 0], t_src[inside])
-    err = np.hypot(x - src["position_x"].to_numpy()[inside], y - src["position_y"].to_numpy()[inside])
+    err = np.hypot(
+        x - src["position_x"].to_numpy()[inside], y - src["position_y"].to_numpy()[inside]
+    )
     assert inside.sum() == 101
     assert err.max() < 0.01, f"max ego position error {err.max():.4f} m"
     assert read_manifest(tmp_path / "ds")["sources"][0]["format"] == "av2"

@@ -38,7 +38,7 @@ def _good(root: Path) -> None:
 
 
 def _bad_inputs(root: Path) -> dict[str, str]:
-    """Write every kind of bad input under root/bad; returns {relative path: expected reason part}."""
+    """Write every kind of bad input under root/bad -> {relative path: expected reason part}."""
     bad = root / "bad"
     bad.mkdir(parents=True)
     (bad / "empty.mcap").write_bytes(b"")
@@ -56,7 +56,9 @@ def _bad_inputs(root: Path) -> dict[str, str]:
     dup = make_log(log_id="dup")
     write_parquet([_select_obs(dup, np.r_[np.arange(dup.tracks.n_obs), 3])], bad / "dup")
     noego = make_log(log_id="noego")
-    write_parquet([_with_tracks(noego, is_ego=np.zeros(noego.tracks.n_tracks, bool))], bad / "noego")
+    write_parquet(
+        [_with_tracks(noego, is_ego=np.zeros(noego.tracks.n_tracks, bool))], bad / "noego"
+    )
     write_parquet([make_log(log_id="short", duration_s=5.0)], bad / "short")
     (bad / "notes.txt").write_text("not a log\n")
     write_parquet([make_log(log_id="back")], bad / "back")
@@ -111,9 +113,14 @@ def test_rerun_is_a_noop_and_a_second_folder_is_byte_identical(tmp_path: Path) -
     again = ingest(tmp_path / "in", tmp_path / "ds")
     assert again.up_to_date
     ingest(tmp_path / "in", tmp_path / "ds2")
-    files = lambda ds: {f["path"]: f["sha256"] for f in read_manifest(ds)["tables"]["agents"]["files"]}  # noqa: E731
+
+    def files(ds: Path) -> dict[str, str]:
+        return {f["path"]: f["sha256"] for f in read_manifest(ds)["tables"]["agents"]["files"]}
+
     assert files(tmp_path / "ds") == files(tmp_path / "ds2")
-    assert (tmp_path / "ds" / "manifest.json").read_text() == (tmp_path / "ds2" / "manifest.json").read_text()
+    assert (tmp_path / "ds" / "manifest.json").read_text() == (
+        tmp_path / "ds2" / "manifest.json"
+    ).read_text()
 
 
 def test_changed_config_needs_overwrite(tmp_path: Path) -> None:
@@ -125,7 +132,9 @@ def test_changed_config_needs_overwrite(tmp_path: Path) -> None:
     assert report.manifest["config"]["max_agents"] == 2
 
 
-def test_killed_run_leaves_no_dataset_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_killed_run_leaves_no_dataset_and_resumes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     _good(tmp_path / "in")
     cfg = IngestConfig(shard_target_bytes=1)  # one shard per unit
     real = pipeline.segment_log

@@ -31,8 +31,12 @@ def test_gap_longer_than_max_gap_is_not_filled() -> None:
     log = make_log(rate_hz=10.0, duration_s=30.0, n_agents=0)
     t = log.tracks
     keep = ~((t.time_ns - t.time_ns.min() > 12e9) & (t.time_ns - t.time_ns.min() < 13e9))
-    gappy = type(t)(**{k: (getattr(t, k)[keep] if getattr(t, k).shape[0] == t.n_obs else getattr(t, k))
-                       for k in t.__dataclass_fields__})
+    gappy = type(t)(
+        **{
+            k: (getattr(t, k)[keep] if getattr(t, k).shape[0] == t.n_obs else getattr(t, k))
+            for k in t.__dataclass_fields__
+        }
+    )
     res = resample_tracks(gappy, 15.0, 0.5)
     times = res.grid_offset_ns[res.step] / 1e9
     assert not ((times > 12.0) & (times < 13.0)).any()
@@ -50,7 +54,9 @@ def test_heading_interpolates_across_wraparound() -> None:
     t = log.tracks
     n = t.n_obs
     heading = np.where(np.arange(n) % 2 == 0, np.pi - 0.01, -np.pi + 0.01)
-    wrapped = type(t)(**{**{k: getattr(t, k) for k in t.__dataclass_fields__}, "heading_rad": heading})
+    wrapped = type(t)(
+        **{**{k: getattr(t, k) for k in t.__dataclass_fields__}, "heading_rad": heading}
+    )
     res = resample_tracks(wrapped, 15.0, 0.5)
     # every interpolated heading stays within 0.011 rad of +-pi, never near 0
     assert (np.abs(np.abs(res.heading_rad) - np.pi) < 0.011).all()
@@ -66,7 +72,11 @@ def test_agents_sorted_nearest_first_and_capped() -> None:
     cfg = IngestConfig(max_agents=3)
     segs = segment_log(log, cfg)
     agents = segs.tables["agents"].to_pydict()
-    first = [tid for sid, tid in zip(agents["segment_id"], agents["track_id"]) if sid.endswith("_000000")]
+    first = [
+        tid
+        for sid, tid in zip(agents["segment_id"], agents["track_id"], strict=True)
+        if sid.endswith("_000000")
+    ]
     assert first == ["ego", "a0", "a1", "a2"]
 
 
@@ -87,8 +97,11 @@ def test_polyline_leaving_and_reentering_is_split() -> None:
     x = np.linspace(-20.0, 120.0, 71)
     y = np.where((x > 30.0) & (x < 70.0), 80.0, 5.0)  # detours far away in the middle
     raw = RawMap(
-        feature_id=np.array([1]), feature_type=np.array([2], np.int8), offsets=np.array([0, 71]),
-        points_xy=np.stack([x, y], 1), successor_offsets=np.array([0, 0]),
+        feature_id=np.array([1]),
+        feature_type=np.array([2], np.int8),
+        offsets=np.array([0, 71]),
+        points_xy=np.stack([x, y], 1),
+        successor_offsets=np.array([0, 0]),
         successor_ids=np.zeros(0, np.int64),
     )
     path = np.stack([np.linspace(0, 100, 151), np.zeros(151)], axis=1)[None]

@@ -22,7 +22,9 @@ def _tables(ds: Path) -> dict[str, pa.Table]:
             sort = [("segment_id", "ascending")] + (
                 [("agent_index", "ascending")] if "agent_index" in t.column_names else []
             )
-            out[f"{name}/{split}"] = t.drop_columns(["source_format"] if name == "segments" else []).sort_by(sort)
+            out[f"{name}/{split}"] = t.drop_columns(
+                ["source_format"] if name == "segments" else []
+            ).sort_by(sort)
     return out
 
 
@@ -42,7 +44,9 @@ def test_mcap_and_parquet_renderings_give_identical_segments(tmp_path: Path) -> 
 def test_10hz_and_20hz_renderings_agree_within_5cm(tmp_path: Path) -> None:
     base = SynthConfig(seed=2, num_logs=2, minutes=0.4, position_noise_m=0.0, heading_noise_rad=0.0)
     for rate in (10.0, 20.0):
-        write_corpus(tmp_path / f"r{rate:g}", SynthConfig(**{**base.__dict__, "rate_hz": rate}), "mcap")
+        write_corpus(
+            tmp_path / f"r{rate:g}", SynthConfig(**{**base.__dict__, "rate_hz": rate}), "mcap"
+        )
         ingest(tmp_path / f"r{rate:g}", tmp_path / f"ds{rate:g}")
     for split in ("train", "test"):
         s10 = load_segments(tmp_path / "ds10", split)

@@ -9,8 +9,9 @@ import pytest
 from bcsac.schema import RawLog
 from bcsac.synth import HazardEvent, SynthConfig, generate_log_with_events
 
-CLEAN = SynthConfig(hazard_rate_per_min=0.0, position_noise_m=0.0, heading_noise_rad=0.0,
-                    velocity_noise_mps=0.0)
+CLEAN = SynthConfig(
+    hazard_rate_per_min=0.0, position_noise_m=0.0, heading_noise_rad=0.0, velocity_noise_mps=0.0
+)
 """No hazards, no sensor noise: the truth."""
 
 

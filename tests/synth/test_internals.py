@@ -20,10 +20,21 @@ from .conftest import CLEAN
 def rec() -> Recording:
     world = build_world(CLEAN)
     plan = plan_signals(len(world.inter_xy), _rng(CLEAN, 0, "signals"))
-    streams = Streams(traffic=_rng(CLEAN, 0, "traffic"), ego=_rng(CLEAN, 0, "ego"),
-                      hazards=_rng(CLEAN, 0, "hazards"))
-    return simulate(world, plan, Densities(factor=1.0), HazardLog(pending=[]), streams, 20.0,
-                    CLEAN.warmup_s, CLEAN.internal_rate_hz)
+    streams = Streams(
+        traffic=_rng(CLEAN, 0, "traffic"),
+        ego=_rng(CLEAN, 0, "ego"),
+        hazards=_rng(CLEAN, 0, "hazards"),
+    )
+    return simulate(
+        world,
+        plan,
+        Densities(factor=1.0),
+        HazardLog(pending=[]),
+        streams,
+        20.0,
+        CLEAN.warmup_s,
+        CLEAN.internal_rate_hz,
+    )
 
 
 def test_lanes_bike_lanes_parking_and_sidewalks(rec: Recording) -> None:

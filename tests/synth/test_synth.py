@@ -140,7 +140,8 @@ def test_motion_is_consistent(clean_logs: list) -> None:
 
 @pytest.mark.parametrize("cross_roads", [0, 1])
 def test_other_layouts_generate(cross_roads: int) -> None:
-    log = generate_log(dataclasses.replace(SHORT, minutes=0.2, cross_roads=cross_roads,
-                                           lanes_per_direction=3), 0)
+    log = generate_log(
+        dataclasses.replace(SHORT, minutes=0.2, cross_roads=cross_roads, lanes_per_direction=3), 0
+    )
     assert log.tracks.is_ego.sum() == 1
     assert (len(log.lights.light_id) > 0) == (cross_roads > 0)

@@ -29,8 +29,9 @@ def _ego_contacts(log: RawLog) -> np.ndarray:
     others = np.flatnonzero(~v["ego"])
     e = np.array([at[int(t)] for t in v["t"][others]])
     a = box_corners(v["x"][e], v["y"][e], v["h"][e], v["length"][e], v["width"][e])
-    b = box_corners(v["x"][others], v["y"][others], v["h"][others], v["length"][others],
-                    v["width"][others])
+    b = box_corners(
+        v["x"][others], v["y"][others], v["h"][others], v["length"][others], v["width"][others]
+    )
     hit = np.zeros(len(v["t"]), bool)
     hit[others] = boxes_overlap(a, b)
     return hit
@@ -42,8 +43,9 @@ def test_careful_ego_never_collides_nor_leaves_the_road(clean_logs: list) -> Non
         assert not _ego_contacts(log).any(), log.log_id
         v = frame_view(log)
         ego = v["ego"]
-        corners = box_corners(v["x"][ego], v["y"][ego], v["h"][ego], v["length"][ego],
-                              v["width"][ego]).reshape(-1, 2)
+        corners = box_corners(
+            v["x"][ego], v["y"][ego], v["h"][ego], v["length"][ego], v["width"][ego]
+        ).reshape(-1, 2)
         a, b = edge_segments(log.map)
         assert signed_edge_distance(corners, a, b).min() > 0.5, log.log_id
         speed = np.hypot(v["vx"][ego], v["vy"][ego])
@@ -66,8 +68,10 @@ def test_no_vehicle_overlaps_without_hazards(clean_logs: list) -> None:
             close = np.hypot(v["x"][idx[i]] - v["x"][idx[j]], v["y"][idx[i]] - v["y"][idx[j]]) < 6
             pairs.append(np.stack([idx[i[close]], idx[j[close]]], 1))
         p = np.concatenate(pairs)
-        box = [box_corners(v["x"][k], v["y"][k], v["h"][k], v["length"][k], v["width"][k])
-               for k in (p[:, 0], p[:, 1])]
+        box = [
+            box_corners(v["x"][k], v["y"][k], v["h"][k], v["length"][k], v["width"][k])
+            for k in (p[:, 0], p[:, 1])
+        ]
         assert not boxes_overlap(*box).any(), log.log_id
 
 
@@ -101,8 +105,10 @@ def test_pedestrians_on_sidewalks_or_crosswalks(clean_logs: list) -> None:
     xy = np.stack([v["x"][ped], v["y"][ped]], axis=1)
     on_road = world.on_surface(xy)
     m = log.map
-    walks = [m.points_xy[m.offsets[f]:m.offsets[f + 1]]
-             for f in np.flatnonzero(m.feature_type == MapFeatureType.CROSSWALK)]
+    walks = [
+        m.points_xy[m.offsets[f] : m.offsets[f + 1]]
+        for f in np.flatnonzero(m.feature_type == MapFeatureType.CROSSWALK)
+    ]
     on_walk = np.any([_in_polygon(xy, w) for w in walks], axis=0)
     assert on_walk.sum() > 0
     assert not (on_road & ~on_walk).any()
@@ -114,12 +120,18 @@ def test_parked_cars_stay_in_the_parking_strip(clean_logs: list) -> None:
     v = frame_view(clean_logs[0][0])
     tr = clean_logs[0][0].tracks
     speed = np.hypot(tr.vx_mps, tr.vy_mps)
-    parked = [k for k in range(tr.n_tracks) if tr.track_type[k] == AgentType.VEHICLE
-              and speed[tr.track_index == k].max() == 0.0 and not tr.is_ego[k]]
+    parked = [
+        k
+        for k in range(tr.n_tracks)
+        if tr.track_type[k] == AgentType.VEHICLE
+        and speed[tr.track_index == k].max() == 0.0
+        and not tr.is_ego[k]
+    ]
     assert len(parked) > 20
     first = np.array([np.flatnonzero(tr.track_index == k)[0] for k in parked])
-    corners = box_corners(v["x"][first], v["y"][first], v["h"][first], v["length"][first],
-                          v["width"][first]).reshape(-1, 2)
+    corners = box_corners(
+        v["x"][first], v["y"][first], v["h"][first], v["length"][first], v["width"][first]
+    ).reshape(-1, 2)
     own = np.min([road_distance(lay, r, corners) for r in (0, 1, 2)], axis=0)
     lanes_end = lay.n_lanes * lay.lane_w + lay.bike_w
     strip = (own > lanes_end - 0.05) & (own < lay.half_width_m)

@@ -20,7 +20,7 @@ def log(clean_logs: list) -> RawLog:
 def _features(log: RawLog, kind: MapFeatureType) -> list[np.ndarray]:
     m = log.map
     picked = np.flatnonzero(m.feature_type == kind)
-    return [m.points_xy[m.offsets[f]:m.offsets[f + 1]] for f in picked]
+    return [m.points_xy[m.offsets[f] : m.offsets[f + 1]] for f in picked]
 
 
 def test_lanes_connect_and_run_with_traffic(log: RawLog) -> None:
@@ -29,18 +29,19 @@ def test_lanes_connect_and_run_with_traffic(log: RawLog) -> None:
     by_id = {int(m.feature_id[f]): f for f in range(m.n_features)}
     assert len(set(m.feature_id.tolist())) == m.n_features
     for f in lanes:
-        pts = m.points_xy[m.offsets[f]:m.offsets[f + 1]]
+        pts = m.points_xy[m.offsets[f] : m.offsets[f + 1]]
         assert len(pts) >= 2 and np.linalg.norm(np.diff(pts, axis=0), axis=1).max() < 1.5
-        for succ in m.successor_ids[m.successor_offsets[f]:m.successor_offsets[f + 1]]:
+        for succ in m.successor_ids[m.successor_offsets[f] : m.successor_offsets[f + 1]]:
             g = by_id[int(succ)]
             assert m.feature_type[g] == MapFeatureType.LANE_CENTERLINE
             assert np.linalg.norm(m.points_xy[m.offsets[g]] - pts[-1]) < 1e-6
     # vehicles drive along the direction of the nearest lane
     tr = log.tracks
     moving = np.flatnonzero(np.hypot(tr.vx_mps, tr.vy_mps) > 3.0)[::50]
-    pts = np.concatenate([m.points_xy[m.offsets[f]:m.offsets[f + 1] - 1] for f in lanes])
-    dirs = np.concatenate([np.diff(m.points_xy[m.offsets[f]:m.offsets[f + 1]], axis=0)
-                           for f in lanes])
+    pts = np.concatenate([m.points_xy[m.offsets[f] : m.offsets[f + 1] - 1] for f in lanes])
+    dirs = np.concatenate(
+        [np.diff(m.points_xy[m.offsets[f] : m.offsets[f + 1]], axis=0) for f in lanes]
+    )
     for i in moving:
         j = np.argmin(np.hypot(pts[:, 0] - tr.x_m[i], pts[:, 1] - tr.y_m[i]))
         if np.hypot(pts[j, 0] - tr.x_m[i], pts[j, 1] - tr.y_m[i]) < 1.0:

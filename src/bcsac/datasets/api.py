@@ -23,7 +23,7 @@ from bcsac.schema import DATASET_TABLES, AgentType, LightState, MapFeatureType, 
 class SegmentArrays:
     """``S`` segments of one split, padded to fixed sizes with valid masks.
 
-    ``A1`` agent slots (slot 0 = ego), ``T`` steps, ``P`` map points, ``R`` route points, ``L`` lights.
+    ``A1`` agent slots (0 = ego), ``T`` steps, ``P`` map points, ``R`` route points, ``L`` lights.
     """
 
     segment_id: np.ndarray
@@ -85,7 +85,9 @@ def split_files(ds: Path, table: str, split: str) -> list[Path]:
     return [Path(ds) / f["path"] for f in files if f["split"] == split]
 
 
-def read_table(ds: Path | str, table: str, split: str, columns: list[str] | None = None) -> pa.Table:
+def read_table(
+    ds: Path | str, table: str, split: str, columns: list[str] | None = None
+) -> pa.Table:
     """One table of one split as an Arrow table (empty with the right schema when no files)."""
     files = split_files(Path(ds), table, split)
     if not files:
@@ -138,14 +140,22 @@ def _rank_in_group(group: np.ndarray) -> np.ndarray:
     return rank
 
 
-def _agents(ds: Path, split: str, seg_id: np.ndarray, n_slots: int, n_t: int) -> dict[str, np.ndarray]:
+def _agents(
+    ds: Path, split: str, seg_id: np.ndarray, n_slots: int, n_t: int
+) -> dict[str, np.ndarray]:
     t = read_table(ds, "agents", split)
     row = _row_index(t["segment_id"].to_numpy(zero_copy_only=False), seg_id)
     slot = t["agent_index"].to_numpy()
     n = seg_id.shape[0]
     out: dict[str, np.ndarray] = {}
-    for name, dtype in (("x_m", np.float64), ("y_m", np.float64), ("heading_rad", np.float32),
-                        ("vx_mps", np.float32), ("vy_mps", np.float32), ("valid", np.bool_)):
+    for name, dtype in (
+        ("x_m", np.float64),
+        ("y_m", np.float64),
+        ("heading_rad", np.float32),
+        ("vx_mps", np.float32),
+        ("vy_mps", np.float32),
+        ("valid", np.bool_),
+    ):
         dense = np.zeros((n, n_slots, n_t), dtype=dtype)
         dense[row, slot] = _list_values(t[name]).reshape(-1, n_t)
         out[name] = dense

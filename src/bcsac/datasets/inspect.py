@@ -24,12 +24,18 @@ def dataset_info(ds: Path | str) -> dict[str, Any]:
     seg_s = (int(cfg["num_steps"]) - 1) / float(cfg["rate_hz"])
     splits: dict[str, Any] = {}
     for split in SPLITS:
-        files = [ds / f["path"] for f in manifest["tables"]["segments"]["files"] if f["split"] == split]
+        files = [
+            ds / f["path"] for f in manifest["tables"]["segments"]["files"] if f["split"] == split
+        ]
         cols = ["log_id", "vehicle_id", "day", "num_agents"]
         seg = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]) if files else None
         n = seg.num_rows if seg is not None else 0
         agents = seg["num_agents"].to_numpy() - 1 if seg is not None else np.zeros(0)
-        pairs = set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist())) if seg else set()
+        pairs = (
+            set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist(), strict=True))
+            if seg is not None
+            else set()
+        )
         splits[split] = {
             "segments": n,
             "logs": len(set(seg["log_id"].to_pylist())) if seg is not None else 0,
@@ -67,7 +73,9 @@ def _check_files(ds: Path, manifest: dict[str, Any]) -> list[str]:
             except (pa.ArrowException, OSError) as exc:
                 problems.append(f"{f['path']}: unreadable Parquet ({exc})")
                 continue
-            if expected is not None and not schema.remove_metadata().equals(expected.remove_metadata()):
+            if expected is not None and not schema.remove_metadata().equals(
+                expected.remove_metadata()
+            ):
                 problems.append(f"{f['path']}: schema differs from the {name} table schema")
             if schema_version(schema) != entry["schema_version"]:
                 problems.append(f"{f['path']}: schema version {schema_version(schema)} != manifest")
@@ -119,7 +127,7 @@ def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
         seg = pq.read_table(path, columns=["vehicle_id", "day", "route_x_m", "route_y_m"])
         if _nan_where_valid(seg, ["route_x_m", "route_y_m"], None):
             problems.append(f"{path.name}: NaN/inf in routes")
-        for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist())):
+        for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist(), strict=True)):
             if owner.setdefault(vd, split) != split:
                 problems.append(f"vehicle-day {vd[0]} {vd[1]} is in both splits")
     return problems

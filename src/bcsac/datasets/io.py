@@ -35,7 +35,7 @@ def part_dir(root: Path, table: str, split: str) -> Path:
 def write_parts(
     table: pa.Table, directory: Path, prefix: str, max_rows_per_file: int
 ) -> list[dict[str, Any]]:
-    """Write ``table`` as zstd Parquet files ``<prefix>-NNN.parquet`` of at most ``max_rows_per_file``.
+    """Write ``table`` as zstd Parquet files ``<prefix>-NNN.parquet`` of ``max_rows_per_file`` rows.
 
     Returns one record per file: path (relative to ``directory``'s dataset root is set by the
     caller), rows, bytes, sha256. Writes nothing for an empty table.
@@ -55,8 +55,12 @@ def write_parts(
             use_dictionary=[f.name for f in table.schema if pa.types.is_string(f.type)],
         )
         records.append(
-            {"path": str(path), "rows": chunk.num_rows, "bytes": path.stat().st_size,
-             "sha256": sha256_file(path)}
+            {
+                "path": str(path),
+                "rows": chunk.num_rows,
+                "bytes": path.stat().st_size,
+                "sha256": sha256_file(path),
+            }
         )
     return records
 

@@ -14,9 +14,9 @@ class IngestConfig:
     num_steps: int = 151
     """States per segment (151 at 15 Hz = 10 s, 150 actions)."""
     stride_steps: int = 150
-    """Grid steps between the starts of consecutive segments (150: back to back, sharing one state)."""
+    """Grid steps between starts of consecutive segments (150: back to back, sharing a state)."""
     max_gap_s: float = 0.5
-    """Never interpolate across a gap between source samples longer than this; such steps are invalid."""
+    """Never interpolate across a gap between source samples longer than this (steps invalid)."""
     max_agents: int = 64
     """Agents kept per segment besides the ego, nearest to the ego first."""
     agent_radius_m: float = 100.0
@@ -32,7 +32,7 @@ class IngestConfig:
     split_salt: str = "bcsac-split-v1"
     """Salt of the (vehicle, day) hash; change it to draw a different split."""
     shard_target_bytes: int = 8 * 1024 * 1024
-    """Inputs are grouped into shards of about this many bytes; a shard is the unit of work and resume."""
+    """Inputs are grouped into shards of about this many bytes (the unit of work and of resume)."""
     max_rows_per_file: int = 2048
     """Upper bound on rows per Parquet part file (bounds file size)."""
 

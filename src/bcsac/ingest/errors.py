@@ -18,6 +18,6 @@ class Reject:
     """One rejected input as recorded in the manifest."""
 
     path: str
-    """The input file (relative to the ingested folder), or ``path#log_id`` for one log in a file."""
+    """The input file (relative to the ingested folder), or ``path#log_id`` for one log of many."""
     reason: str
     """A sentence a user can act on."""

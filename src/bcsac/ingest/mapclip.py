@@ -122,7 +122,9 @@ def segment_lights(
     seg, light = np.nonzero(d.min(axis=1) <= radius_m)
     order = np.lexsort((raw.time_ns, raw.light_index))
     obs_light, obs_time = raw.light_index[order], raw.time_ns[order]
-    span = int(max(obs_time.max(), step_time_ns.max()) - min(obs_time.min(), step_time_ns.min())) + 1
+    span = (
+        int(max(obs_time.max(), step_time_ns.max()) - min(obs_time.min(), step_time_ns.min())) + 1
+    )
     base = min(int(obs_time.min()), int(step_time_ns.min()))
     key_obs = obs_light.astype(np.int64) * span + (obs_time - base)
     q_time = step_time_ns[seg]
@@ -150,8 +152,10 @@ def build_routes(
     lanes = _lane_index(raw)
     start = _route_start_vertices(raw, lanes, paths_xy[:, -1], heading_rad)
     id_to_row = {int(v): i for i, v in enumerate(raw.feature_id)}
-    ext = [_extend_along_lanes(raw, lanes, int(start[s]), paths_xy[s, -1], id_to_row, extension_m)
-           for s in range(n_seg)]
+    ext = [
+        _extend_along_lanes(raw, lanes, int(start[s]), paths_xy[s, -1], id_to_row, extension_m)
+        for s in range(n_seg)
+    ]
     lens = np.array([n_t + e.shape[0] for e in ext], dtype=np.int64)
     pieces = [np.concatenate([paths_xy[s], ext[s]]) for s in range(n_seg)]
     points = np.concatenate(pieces) if pieces else np.zeros((0, 2))

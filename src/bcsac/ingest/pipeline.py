@@ -1,12 +1,12 @@
 """``bcsac ingest``: discover logs, segment them shard by shard, publish a dataset folder.
 
 IO lives at the two ends: :func:`process_shard` reads one shard's inputs and writes its part files;
-:func:`ingest` plans shards, runs them through the stage runner and publishes the folder. The work in
-between is :func:`bcsac.ingest.tables.segment_log`, a pure function.
+:func:`ingest` plans shards, runs them through the stage runner and publishes the folder. The
+work in between is :func:`bcsac.ingest.tables.segment_log`, a pure function.
 
 A run writes into ``<DS>.partial`` next to the target and renames it into place when every shard is
-done. Each finished shard leaves a marker there, so a killed run resumes where it stopped; a rerun on
-the same inputs and config finds the published dataset up to date and does nothing.
+done. Each finished shard leaves a marker there, so a killed run resumes where it stopped; a rerun
+on the same inputs and config finds the published dataset up to date and does nothing.
 """
 
 from __future__ import annotations
@@ -143,7 +143,9 @@ def _segment_unit(
             continue
         except Exception as exc:
             log.debug("segmenting %s failed:\n%s", where, traceback.format_exc())
-            rejects.append({"path": where, "reason": f"internal error: {type(exc).__name__}: {exc}"})
+            rejects.append(
+                {"path": where, "reason": f"internal error: {type(exc).__name__}: {exc}"}
+            )
             continue
         if segs.num_segments == 0:
             reason = f"no {cfg.duration_s:.0f} s window with the ego valid at every step"
@@ -168,7 +170,9 @@ def process_shard(
         for split in SPLITS:
             for stale in part_dir(staging, table, split).glob(f"{prefix}-*.parquet"):
                 stale.unlink()
-    per_split: dict[str, dict[str, list[pa.Table]]] = {s: {t: [] for t in DATASET_TABLES} for s in SPLITS}
+    per_split: dict[str, dict[str, list[pa.Table]]] = {
+        s: {t: [] for t in DATASET_TABLES} for s in SPLITS
+    }
     rejects: list[dict[str, str]] = []
     n_logs = 0
     for unit in shard.units:
@@ -180,9 +184,14 @@ def process_shard(
                 per_split[split][name].append(table)
     files, counts = _write_shard(per_split, staging, prefix, cfg.max_rows_per_file)
     sources = [
-        {"path": _rel(p, root), "format": u.format, "bytes": Path(p).stat().st_size,
-         "sha256": sha256_file(Path(p))}
-        for u in shard.units for p in u.paths
+        {
+            "path": _rel(p, root),
+            "format": u.format,
+            "bytes": Path(p).stat().st_size,
+            "sha256": sha256_file(Path(p)),
+        }
+        for u in shard.units
+        for p in u.paths
     ]
     result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs)
     marker.parent.mkdir(parents=True, exist_ok=True)
@@ -312,7 +321,9 @@ def build_manifest(
     for name, schema in DATASET_TABLES.items():
         files = [
             {k: f[k] for k in ("path", "split", "rows", "bytes", "sha256")}
-            for r in results for f in r.files if f["table"] == name
+            for r in results
+            for f in r.files
+            if f["table"] == name
         ]
         rows = {s: sum(f["rows"] for f in files if f["split"] == s) for s in SPLITS}
         tables[name] = {

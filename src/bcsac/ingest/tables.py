@@ -70,7 +70,9 @@ def segment_log(log: RawLog, cfg: IngestConfig) -> LogSegments:
     step_ns = res.t_ref_ns + res.grid_offset_ns[win.steps]
     seg_ids = np.array([f"{log.log_id}_{k:06d}" for k in win.start_step], dtype=object)
     paths = np.stack([ego["x_m"][win.steps], ego["y_m"][win.steps]], axis=-1)
-    routes = build_routes(log.map, paths, ego["heading_rad"][win.steps[:, -1]], cfg.route_extension_m)
+    routes = build_routes(
+        log.map, paths, ego["heading_rad"][win.steps[:, -1]], cfg.route_extension_m
+    )
     split = assign_split(log.vehicle_id, log.day, cfg.test_fraction, cfg.split_salt)
     tables = {
         "segments": _segments_table(log, cfg, win, step_ns, seg_ids, agents, routes),

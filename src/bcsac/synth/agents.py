@@ -24,8 +24,9 @@ class Registry:
     width_m: list[float] = field(default_factory=list)
     parked: list[bool] = field(default_factory=list)
 
-    def add(self, kind: AgentType, length_m: np.ndarray, width_m: np.ndarray,
-            parked: bool = False) -> np.ndarray:
+    def add(
+        self, kind: AgentType, length_m: np.ndarray, width_m: np.ndarray, parked: bool = False
+    ) -> np.ndarray:
         """Register ``n`` new agents; returns their (n,) int64 uids."""
         start = len(self.kind)
         n = len(length_m)
@@ -110,8 +111,18 @@ class Movers:
         kwargs["next_stop_m"][:] = np.inf
         kwargs["box_stop_m"][:] = -np.inf
         kwargs["wrap_m"][:] = np.inf
-        for name in ("lc_len_m", "half_len_m", "width_m", "v0_mps", "headway_s", "a_max_mps2",
-                     "b_comf_mps2", "gap0_m", "b_max_mps2", "b_commit_mps2"):
+        for name in (
+            "lc_len_m",
+            "half_len_m",
+            "width_m",
+            "v0_mps",
+            "headway_s",
+            "a_max_mps2",
+            "b_comf_mps2",
+            "gap0_m",
+            "b_max_mps2",
+            "b_commit_mps2",
+        ):
             kwargs[name][:] = 1.0  # harmless values for free slots (no 0/0 in the IDM)
         return Movers(**kwargs)
 

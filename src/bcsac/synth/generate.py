@@ -64,8 +64,9 @@ def _map_for(layout: Layout, step_m: float) -> MapBuild:
     return build_map(_build_world(layout), step_m)
 
 
-def _events(rec: Recording, tix: TrackIndex, used: np.ndarray, track_ids: np.ndarray,
-            t0_ns: int) -> list[HazardEvent]:
+def _events(
+    rec: Recording, tix: TrackIndex, used: np.ndarray, track_ids: np.ndarray, t0_ns: int
+) -> list[HazardEvent]:
     """Hazards with the id of the actor's track at onset (nearest visible run otherwise)."""
     out = []
     for kind, onset_s, uid, severity in rec.hazards:
@@ -76,8 +77,14 @@ def _events(rec: Recording, tix: TrackIndex, used: np.ndarray, track_ids: np.nda
             track_id = str(track_ids[mine[int(np.argmin(miss))]])
         else:
             track_id = f"{'ped' if kind == 'ped_step_out' else 'veh'}-{uid:05d}"
-        out.append(HazardEvent(kind=kind, time_ns=t0_ns + int(round(onset_s * 1e9)),
-                               track_id=track_id, severity=float(severity)))
+        out.append(
+            HazardEvent(
+                kind=kind,
+                time_ns=t0_ns + int(round(onset_s * 1e9)),
+                track_id=track_id,
+                severity=float(severity),
+            )
+        )
     return out
 
 
@@ -86,25 +93,55 @@ def generate_log_with_events(cfg: SynthConfig, index: int) -> tuple[RawLog, list
     world = build_world(cfg)
     duration = cfg.minutes * 60.0
     plan = plan_signals(len(world.inter_xy), _rng(cfg, index, "signals"))
-    hazards = HazardLog(pending=plan_hazards(cfg.hazard_rate_per_min, duration,
-                                             _rng(cfg, index, "hazard_plan"), cfg.hazard_kinds))
-    streams = Streams(traffic=_rng(cfg, index, "traffic"), ego=_rng(cfg, index, "ego"),
-                      hazards=_rng(cfg, index, "hazards"))
-    rec = simulate(world, plan, Densities(factor=cfg.traffic_density), hazards, streams, duration,
-                   cfg.warmup_s, cfg.internal_rate_hz)
+    hazards = HazardLog(
+        pending=plan_hazards(
+            cfg.hazard_rate_per_min, duration, _rng(cfg, index, "hazard_plan"), cfg.hazard_kinds
+        )
+    )
+    streams = Streams(
+        traffic=_rng(cfg, index, "traffic"),
+        ego=_rng(cfg, index, "ego"),
+        hazards=_rng(cfg, index, "hazards"),
+    )
+    rec = simulate(
+        world,
+        plan,
+        Densities(factor=cfg.traffic_density),
+        hazards,
+        streams,
+        duration,
+        cfg.warmup_s,
+        cfg.internal_rate_hz,
+    )
     vehicle_id, day, t0_ns = log_start_ns(cfg, index)
     t_s = output_times(cfg, index)
-    noise = Noise(cfg.position_noise_m, cfg.heading_noise_rad, cfg.velocity_noise_mps,
-                  _rng(cfg, index, "noise"))
+    noise = Noise(
+        cfg.position_noise_m,
+        cfg.heading_noise_rad,
+        cfg.velocity_noise_mps,
+        _rng(cfg, index, "noise"),
+    )
     tracks, tix, used = render_tracks(world, rec, t_s, t0_ns, cfg.sensor_range_m, noise)
     mapb = _map_for(world.layout, cfg.map_resolution_m)
     t_ns = t0_ns + np.round(t_s * 1e9).astype(np.int64)
     lights = build_lights(world, plan, mapb.incoming_lane_id, t_s, t_ns)
-    log = RawLog(log_id=f"synth-s{cfg.seed}-{index:04d}", vehicle_id=vehicle_id, day=day,
-                 tracks=tracks, map=mapb.raw, lights=lights, source_format=SOURCE_FORMAT)
+    log = RawLog(
+        log_id=f"synth-s{cfg.seed}-{index:04d}",
+        vehicle_id=vehicle_id,
+        day=day,
+        tracks=tracks,
+        map=mapb.raw,
+        lights=lights,
+        source_format=SOURCE_FORMAT,
+    )
     events = _events(rec, tix, used, tracks.track_id, t0_ns)
-    logger.debug("log %s: %d tracks, %d observations, %d hazards", log.log_id, tracks.n_tracks,
-                 tracks.n_obs, len(events))
+    logger.debug(
+        "log %s: %d tracks, %d observations, %d hazards",
+        log.log_id,
+        tracks.n_tracks,
+        tracks.n_obs,
+        len(events),
+    )
     return log, events
 
 

@@ -49,8 +49,11 @@ def _piece_end(rows: np.ndarray) -> np.ndarray:
     half = 0.5 * kappa * length
     sinc = np.sinc(half / np.pi)
     return np.stack(
-        [x0 + length * np.cos(h0 + half) * sinc, y0 + length * np.sin(h0 + half) * sinc,
-         h0 + kappa * length],
+        [
+            x0 + length * np.cos(h0 + half) * sinc,
+            y0 + length * np.sin(h0 + half) * sinc,
+            h0 + kappa * length,
+        ],
         axis=1,
     )
 
@@ -136,8 +139,14 @@ class CurveSet:
         """Curvature at already wrapped arc lengths (cheap: no trigonometry)."""
         return self.piece_rows[self.piece_of(curve, s_mod), 1]
 
-    def advance(self, piece: np.ndarray, s_m: np.ndarray, s_mod: np.ndarray, d_m: np.ndarray,
-                path_m: np.ndarray) -> np.ndarray:
+    def advance(
+        self,
+        piece: np.ndarray,
+        s_m: np.ndarray,
+        s_mod: np.ndarray,
+        d_m: np.ndarray,
+        path_m: np.ndarray,
+    ) -> np.ndarray:
         """Arc length reached after moving ``path_m`` (signed) along the offset curve at ``d``,
         from ``s`` (wrapped: ``s_mod``, in piece ``piece``).
 
@@ -175,13 +184,13 @@ def _neighbour_pieces(counts: list[int], closed: list[bool]) -> dict[str, np.nda
         nxt.append(np.where(idx + 1 < first + n, idx + 1, first if ring else idx))
         prv.append(np.where(idx - 1 >= first, idx - 1, first + n - 1 if ring else idx))
         first += n
-    return dict(piece_next=np.concatenate(nxt).astype(np.int64),
-                piece_prev=np.concatenate(prv).astype(np.int64))
+    return dict(
+        piece_next=np.concatenate(nxt).astype(np.int64),
+        piece_prev=np.concatenate(prv).astype(np.int64),
+    )
 
 
-def round_rect_sdf(
-    xy: np.ndarray, half_x_m: float, half_y_m: float, radius_m: float
-) -> np.ndarray:
+def round_rect_sdf(xy: np.ndarray, half_x_m: float, half_y_m: float, radius_m: float) -> np.ndarray:
     """(n,) signed distance of (n, 2) points to a rounded rectangle centred at the origin."""
     q = np.abs(xy) - np.array([half_x_m - radius_m, half_y_m - radius_m])
     outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)

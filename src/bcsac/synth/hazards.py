@@ -88,8 +88,12 @@ class StepContext:
     """End of the log: hazards whose onset would fall after it are not started."""
 
 
-def plan_hazards(rate_per_min: float, duration_s: float, rng: np.random.Generator,
-                 kinds: tuple[str, ...] = HAZARD_KINDS) -> list[PlannedHazard]:
+def plan_hazards(
+    rate_per_min: float,
+    duration_s: float,
+    rng: np.random.Generator,
+    kinds: tuple[str, ...] = HAZARD_KINDS,
+) -> list[PlannedHazard]:
     """Poisson number of hazards at uniform times; severity ``u**3`` (mostly mild, a long tail)."""
     if rate_per_min <= 0 or duration_s <= 8.0 or not kinds:
         return []
@@ -99,8 +103,10 @@ def plan_hazards(rate_per_min: float, duration_s: float, rng: np.random.Generato
     weights = _KIND_WEIGHTS[allowed] / _KIND_WEIGHTS[allowed].sum()
     picks = rng.choice(allowed, size=n, p=weights)
     severity = rng.random(n) ** 3
-    return [PlannedHazard(HAZARD_KINDS[k], float(t), float(s))
-            for k, t, s in zip(picks, times, severity, strict=True)]
+    return [
+        PlannedHazard(HAZARD_KINDS[k], float(t), float(s))
+        for k, t, s in zip(picks, times, severity, strict=True)
+    ]
 
 
 def try_hazards(c: StepContext, log: HazardLog) -> None:
@@ -152,8 +158,9 @@ def _cut_in(c: StepContext, hz: PlannedHazard) -> _Result:
         clear = c.sig.dist_next_m[k] > 40.0 and not c.sig.in_box[k]
         if fits and room and clear:
             duration = 3.0 - 1.6 * hz.severity
-            start_lane_change(c.world, mv, c.view, np.array([k]), np.array([lane]),
-                              np.array([duration]))
+            start_lane_change(
+                c.world, mv, c.view, np.array([k]), np.array([lane]), np.array([duration])
+            )
             if hz.severity > 0.3:
                 mv.force_acc_mps2[k] = -(1.0 + 4.0 * hz.severity)
                 mv.force_until_s[k] = c.t_s + duration + 1.0
@@ -183,8 +190,9 @@ def _ped_step_out(c: StepContext, hz: PlannedHazard) -> _Result:
     cw, lane = int(mv.cw[_EGO]), int(mv.lane[_EGO])
     speed = 1.6 + 1.6 * hz.severity
     delay = 0.8
-    d_seen = min((lane + 1) * lay.lane_w + 0.7 + speed * RUNNER_ANTICIPATION_S,
-                 runner_visible_d(c.world))
+    d_seen = min(
+        (lane + 1) * lay.lane_w + 0.7 + speed * RUNNER_ANTICIPATION_S, runner_visible_d(c.world)
+    )
     t_reach = delay + (lay.half_width_m + 0.5 - d_seen) / speed
     ttc = 0.4 + 3.6 * (1.0 - hz.severity)
     want = c.view.s_mod[_EGO] + mv.half_len_m[_EGO] + mv.v_mps[_EGO] * (t_reach + ttc)
@@ -249,8 +257,14 @@ def _runner_delta(hz: PlannedHazard) -> float:
     return sign * 3.0 * (1.0 - hz.severity)
 
 
-def _jump_queue(c: StepContext, cw: int, inter: int, lane: int, s_conf: float, t_r: float,
-                ) -> _Result:
+def _jump_queue(
+    c: StepContext,
+    cw: int,
+    inter: int,
+    lane: int,
+    s_conf: float,
+    t_r: float,
+) -> _Result:
     """The first car waiting at the red starts off about ``t_r`` before it would hit the ego."""
     w, mv = c.world, c.mv
     ap_r = int(np.flatnonzero((w.ap_cw == cw) & (w.ap_inter == inter))[0])
@@ -268,8 +282,14 @@ def _jump_queue(c: StepContext, cw: int, inter: int, lane: int, s_conf: float, t
     return int(mv.uid[k]), c.t_s, c.t_s
 
 
-def _spawn_runner(c: StepContext, cw: int, inter: int, lane: int, s_conf: float, t_r: float,
-                  ) -> _Result:
+def _spawn_runner(
+    c: StepContext,
+    cw: int,
+    inter: int,
+    lane: int,
+    s_conf: float,
+    t_r: float,
+) -> _Result:
     w, mv = c.world, c.mv
     if t_r < 2.0 or w.curves.closed[cw]:
         return None
@@ -291,8 +311,18 @@ def _spawn_runner(c: StepContext, cw: int, inter: int, lane: int, s_conf: float,
         return None
     params["v0"][:] = v_r
     params["headway"][:] = 1.0
-    uid = place_movers(mv, c.reg, slots, params, np.array([cw]), np.array([lane]), np.array([s0]),
-                       np.array([v_r]), False, w)
+    uid = place_movers(
+        mv,
+        c.reg,
+        slots,
+        params,
+        np.array([cw]),
+        np.array([lane]),
+        np.array([s0]),
+        np.array([v_r]),
+        False,
+        w,
+    )
     mv.runner[slots], mv.commit[slots] = True, ap_r
     to_stop = w.ap_s_stop[ap_r] - (s0 + half)
     onset = c.t_s + to_stop / v_r
@@ -300,5 +330,9 @@ def _spawn_runner(c: StepContext, cw: int, inter: int, lane: int, s_conf: float,
     return int(uid[0]), float(onset), float(noticed)
 
 
-_TRIGGERS = {"cut_in": _cut_in, "hard_brake": _hard_brake, "ped_step_out": _ped_step_out,
-             "red_light_runner": _red_light_runner}
+_TRIGGERS = {
+    "cut_in": _cut_in,
+    "hard_brake": _hard_brake,
+    "ped_step_out": _ped_step_out,
+    "red_light_runner": _red_light_runner,
+}

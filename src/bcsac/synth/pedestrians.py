@@ -12,8 +12,15 @@ from bcsac.synth.agents import Movers, Peds, Registry, free_slots
 from bcsac.synth.traffic import MoverView, Obstacles
 from bcsac.synth.world import World
 
-__all__ = ["PedView", "ped_view", "ped_step", "ped_obstacles", "spawn_peds", "add_runner_ped",
-           "PED_SIZE_M"]
+__all__ = [
+    "PedView",
+    "ped_view",
+    "ped_step",
+    "ped_obstacles",
+    "spawn_peds",
+    "add_runner_ped",
+    "PED_SIZE_M",
+]
 
 PED_SIZE_M = 0.6
 """Pedestrian boxes are square."""
@@ -46,8 +53,12 @@ class PedView:
     """Reference-curve piece."""
 
 
-def _on_crossing(world: World, cw: np.ndarray, s_m: np.ndarray, margin_m: float = 0.0,
-                 ) -> np.ndarray:
+def _on_crossing(
+    world: World,
+    cw: np.ndarray,
+    s_m: np.ndarray,
+    margin_m: float = 0.0,
+) -> np.ndarray:
     """(n,) bool: sidewalk positions on a crosswalk, or within ``margin`` of one."""
     s_mod = world.curves.wrap(cw, s_m)
     nxt, nxt_s, prv, prv_s = world.crossings.around(cw, s_mod)
@@ -60,8 +71,9 @@ def _crowded(peds: Peds, cw: np.ndarray, lane: np.ndarray, s_m: np.ndarray) -> n
     """(n,) bool: another pedestrian is within a metre in the same pedestrian lane."""
     on = np.flatnonzero(peds.active & ~peds.crossing_road)
     same = (peds.cw[on][None, :] == cw[:, None]) & (peds.lane[on][None, :] == lane[:, None])
-    return (same & (np.abs(_ds(peds.s_m[on][None, :] - s_m[:, None], peds.wrap_m[on])) < 1.0)
-            ).any(axis=1)
+    return (same & (np.abs(_ds(peds.s_m[on][None, :] - s_m[:, None], peds.wrap_m[on])) < 1.0)).any(
+        axis=1
+    )
 
 
 def _ds(ds_m: np.ndarray, wrap_m: np.ndarray) -> np.ndarray:
@@ -141,8 +153,9 @@ def advance_crossings(world: World, peds: Peds) -> None:
         peds.cross[k] = world.cr_prev[x[k]]
 
 
-def _walk_allowed(world: World, x: np.ndarray, light: np.ndarray, green_left: np.ndarray,
-                  v_des: np.ndarray) -> np.ndarray:
+def _walk_allowed(
+    world: World, x: np.ndarray, light: np.ndarray, green_left: np.ndarray, v_des: np.ndarray
+) -> np.ndarray:
     """Walk signal at crosswalk ``x`` with enough green left to get across at ``v_des``."""
     if len(world.cr_cw) == 0:
         return np.ones(x.shape, bool)
@@ -162,14 +175,31 @@ def ped_view(world: World, peds: Peds) -> PedView:
     s_mod = np.mod(peds.s_m, peds.wrap_m)
     piece = world.curves.piece_of(peds.cw, s_mod)
     stretch = 1.0 + world.curves.piece_rows[piece, 1] * peds.d_m
-    return PedView(s_dot=np.where(walker, peds.direction * peds.v_mps / stretch, 0.0),
-                   d_dot=np.where(runner, -peds.v_mps, 0.0), heading_rel=heading_rel,
-                   crossing=on_x, rel_s=rel, ahead=x_ahead, kerb_m=kerb, stretch=stretch,
-                   s_mod=s_mod, piece=piece)
+    return PedView(
+        s_dot=np.where(walker, peds.direction * peds.v_mps / stretch, 0.0),
+        d_dot=np.where(runner, -peds.v_mps, 0.0),
+        heading_rel=heading_rel,
+        crossing=on_x,
+        rel_s=rel,
+        ahead=x_ahead,
+        kerb_m=kerb,
+        stretch=stretch,
+        s_mod=s_mod,
+        piece=piece,
+    )
 
 
-def ped_step(world: World, peds: Peds, view: PedView, light: np.ndarray, green_left: np.ndarray,
-             t_s: float, dt_s: float, mv: Movers, mv_view: MoverView) -> None:
+def ped_step(
+    world: World,
+    peds: Peds,
+    view: PedView,
+    light: np.ndarray,
+    green_left: np.ndarray,
+    t_s: float,
+    dt_s: float,
+    mv: Movers,
+    mv_view: MoverView,
+) -> None:
     """Advance every pedestrian one step: walk, wait at kerbs for the walk signal, run across
     (but not into the side of a car)."""
     walker = peds.active & ~peds.crossing_road
@@ -192,8 +222,7 @@ def ped_step(world: World, peds: Peds, view: PedView, light: np.ndarray, green_l
     clamped = step > room
     step = np.where(clamped, room, step)
     peds.v_mps[:] = np.where(clamped, np.maximum(2.0 * room / dt_s - v_prev, 0.0), v_new)
-    moved = world.curves.advance(view.piece, peds.s_m, view.s_mod, peds.d_m,
-                                 peds.direction * step)
+    moved = world.curves.advance(view.piece, peds.s_m, view.s_mod, peds.d_m, peds.direction * step)
     peds.s_m[:] = np.where(walker, moved, peds.s_m)
     peds.d_m[:] -= np.where(runner, step, 0.0)
     peds.life[:] -= np.where(peds.direction == 0, dt_s, step)
@@ -290,7 +319,8 @@ def _runner_obstacles(world: World, peds: Peds, run: np.ndarray) -> tuple[np.nda
     near = seen & (d[:, None] + reach > lo) & (reach_lo[:, None] < hi)
     d_far = -d
     far = (d_far[:, None] + reach + v[:, None] * _FAR_SIDE_ANTICIPATION_S > lo) & (
-        d_far[:, None] - reach < hi)
+        d_far[:, None] - reach < hi
+    )
     i, lane = np.nonzero(near)
     j, lane2 = np.nonzero(far)
     opp = world.cw_opposite[cw]
@@ -345,8 +375,9 @@ def _walk_lanes(n_lanes: int, direction: np.ndarray, rng: np.random.Generator) -
     return (lo + np.floor(u * (hi - lo))).astype(np.int64)
 
 
-def add_runner_ped(world: World, peds: Peds, reg: Registry, cw: int, s_m: float, speed_mps: float,
-                   start_s: float) -> int:
+def add_runner_ped(
+    world: World, peds: Peds, reg: Registry, cw: int, s_m: float, speed_mps: float, start_s: float
+) -> int:
     """A hazard pedestrian at the kerb of ``cw`` at ``s`` who runs across from ``start_s``.
 
     Returns its uid, or -1 if the pool is full.

@@ -67,8 +67,14 @@ def make_parked(world: World, reg: Registry, rng: np.random.Generator, fill: flo
     width = np.clip(1.8 + (car_len - 4.0) / 1.2 * 0.3 + rng.normal(0, 0.04, n), 1.8, 2.1)
     uid = reg.add(AgentType.VEHICLE, car_len, width, parked=True)
     d = lay.park_d_m + rng.uniform(-0.15, 0.15, n)
-    return Parked(uid=uid, cw=cw_all.astype(np.int64), s_m=s_all, d_m=d,
-                  gap_cw=np.concatenate(gap_cw).astype(np.int64), gap_s_m=np.concatenate(gap_s))
+    return Parked(
+        uid=uid,
+        cw=cw_all.astype(np.int64),
+        s_m=s_all,
+        d_m=d,
+        gap_cw=np.concatenate(gap_cw).astype(np.int64),
+        gap_s_m=np.concatenate(gap_s),
+    )
 
 
 def gap_table(world: World, parked: Parked) -> SortedTable:
@@ -76,8 +82,9 @@ def gap_table(world: World, parked: Parked) -> SortedTable:
     return SortedTable.build(parked.gap_cw, parked.gap_s_m, world.curves.wrap_m)[0]
 
 
-def _lane_positions(length_m: float, closed: bool, spacing_m: float, min_gap_m: float,
-                    rng: np.random.Generator) -> np.ndarray:
+def _lane_positions(
+    length_m: float, closed: bool, spacing_m: float, min_gap_m: float, rng: np.random.Generator
+) -> np.ndarray:
     """Centre arc lengths of movers along one lane: gaps ``min_gap + exponential``."""
     n_max = int(length_m / min_gap_m) + 2
     gaps = min_gap_m + rng.exponential(max(spacing_m - min_gap_m, 1.0), n_max)
@@ -96,8 +103,14 @@ def _in_intersection(world: World, cw: int, s: np.ndarray) -> np.ndarray:
     return before | inside
 
 
-def _initial_movers(world: World, dens: Densities, rng: np.random.Generator,
-                    ego_cw: int, ego_lane: int, ego_s: float) -> list[tuple[int, int, np.ndarray]]:
+def _initial_movers(
+    world: World,
+    dens: Densities,
+    rng: np.random.Generator,
+    ego_cw: int,
+    ego_lane: int,
+    ego_s: float,
+) -> list[tuple[int, int, np.ndarray]]:
     """(cw, lane, s) batches of initial movers, keeping 30 m around the ego free."""
     n = world.layout.n_lanes
     out = []
@@ -109,15 +122,19 @@ def _initial_movers(world: World, dens: Densities, rng: np.random.Generator,
             s = _lane_positions(length, closed, spacing, 9.0 if lane < n else 4.0, rng)
             s = s[~_in_intersection(world, cw, s)]
             if cw == ego_cw and lane == ego_lane:
-                delta = np.abs(world.curves.wrap(np.full(s.shape, cw), s - ego_s + 0.5 * length)
-                               - 0.5 * length)
+                delta = np.abs(
+                    world.curves.wrap(np.full(s.shape, cw), s - ego_s + 0.5 * length) - 0.5 * length
+                )
                 s = s[delta > 30.0]
             out.append((cw, lane, s))
     return out
 
 
-def populate(world: World, dens: Densities, rng: np.random.Generator,
-             ) -> tuple[Movers, Peds, Parked, Registry]:
+def populate(
+    world: World,
+    dens: Densities,
+    rng: np.random.Generator,
+) -> tuple[Movers, Peds, Parked, Registry]:
     """The ego (uid 0, slot 0) on the ring, moving traffic, parked cars and pedestrians."""
     reg = Registry()
     ego_cw = int(rng.integers(2))
@@ -127,18 +144,30 @@ def populate(world: World, dens: Densities, rng: np.random.Generator,
     n_init = sum(len(b[2]) for b in batches)
     mv = Movers.allocate(int(1.3 * n_init) + 32)
     ego_params = sample_drivers("ego", 1, rng)
-    place_movers(mv, reg, np.array([0]), ego_params, np.array([ego_cw]), np.array([ego_lane]),
-                 np.array([ego_s]), ego_params["v0"] * 0.8, False, world)
+    place_movers(
+        mv,
+        reg,
+        np.array([0]),
+        ego_params,
+        np.array([ego_cw]),
+        np.array([ego_lane]),
+        np.array([ego_s]),
+        ego_params["v0"] * 0.8,
+        False,
+        world,
+    )
     slot = 1
     for cw, lane, s in batches:
         bike = lane == world.layout.n_lanes
         params = sample_drivers("cyclist" if bike else "vehicle", len(s), rng)
-        limit = world.speed_limit(np.full(s.shape, cw), np.full(s.shape, lane),
-                                  world.curves.wrap(np.full(s.shape, cw), s))
+        limit = world.speed_limit(
+            np.full(s.shape, cw), np.full(s.shape, lane), world.curves.wrap(np.full(s.shape, cw), s)
+        )
         v = np.minimum(params["v0"] * 0.85, limit)
         slots = np.arange(slot, slot + len(s))
-        place_movers(mv, reg, slots, params, np.full(s.shape, cw), np.full(s.shape, lane), s, v,
-                     bike, world)
+        place_movers(
+            mv, reg, slots, params, np.full(s.shape, cw), np.full(s.shape, lane), s, v, bike, world
+        )
         room = mv.next_stop_m[slots] - (s + 0.5 * params["length"]) - 3.0
         mv.v_mps[slots] = np.minimum(v, np.sqrt(2.0 * 2.0 * np.maximum(room, 0.0)))
         slot += len(s)

@@ -21,8 +21,12 @@ from bcsac.synth.world import World
 __all__ = ["Noise", "Group", "TrackIndex", "render_tracks", "groups"]
 
 _HYSTERESIS_M = 5.0
-_PREFIX = {int(AgentType.VEHICLE): "veh", int(AgentType.PEDESTRIAN): "ped",
-           int(AgentType.CYCLIST): "cyc", int(AgentType.OTHER): "obj"}
+_PREFIX = {
+    int(AgentType.VEHICLE): "veh",
+    int(AgentType.PEDESTRIAN): "ped",
+    int(AgentType.CYCLIST): "cyc",
+    int(AgentType.OTHER): "obj",
+}
 
 
 @dataclass(frozen=True)
@@ -48,9 +52,18 @@ class Group:
     heading: np.ndarray
 
 
-def _frame_states(world: World, uid: np.ndarray, cw: np.ndarray, s: np.ndarray, d: np.ndarray,
-                  along: np.ndarray, lat: np.ndarray, extra: np.ndarray, slope: bool,
-                  dt_s: float) -> Group:
+def _frame_states(
+    world: World,
+    uid: np.ndarray,
+    cw: np.ndarray,
+    s: np.ndarray,
+    d: np.ndarray,
+    along: np.ndarray,
+    lat: np.ndarray,
+    extra: np.ndarray,
+    slope: bool,
+    dt_s: float,
+) -> Group:
     """States of ``(cw, s, d)`` moving at ``ds/dt = along``, ``dd/dt = lat``, evaluated only where
     ``uid >= 0``; ``extra`` is the heading relative to the tangent, or (``slope``) the slope
     ``dd/ds`` of a vehicle whose heading follows its motion."""
@@ -70,11 +83,30 @@ def _frame_states(world: World, uid: np.ndarray, cw: np.ndarray, s: np.ndarray, 
 
 def groups(world: World, rec: Recording) -> list[Group]:
     """Movers (ego in column 0), pedestrians and parked cars."""
-    movers = _frame_states(world, rec.mover_uid, rec.mover_cw, rec.mover_s, rec.mover_d,
-                           rec.mover_v, rec.mover_slope * rec.mover_v, rec.mover_slope, True,
-                           rec.dt_s)
-    peds = _frame_states(world, rec.ped_uid, rec.ped_cw, rec.ped_s, rec.ped_d, rec.ped_s_dot,
-                         rec.ped_d_dot, rec.ped_heading_rel, False, rec.ped_dt_s)
+    movers = _frame_states(
+        world,
+        rec.mover_uid,
+        rec.mover_cw,
+        rec.mover_s,
+        rec.mover_d,
+        rec.mover_v,
+        rec.mover_slope * rec.mover_v,
+        rec.mover_slope,
+        True,
+        rec.dt_s,
+    )
+    peds = _frame_states(
+        world,
+        rec.ped_uid,
+        rec.ped_cw,
+        rec.ped_s,
+        rec.ped_d,
+        rec.ped_s_dot,
+        rec.ped_d_dot,
+        rec.ped_heading_rel,
+        False,
+        rec.ped_dt_s,
+    )
     pk = rec.parked
     k, r = len(pk.uid), rec.mover_uid.shape[0]
     x, y, h, _ = world.curves.frame(pk.cw, pk.s_m)
@@ -137,14 +169,22 @@ def _number_runs(uid: np.ndarray, first_s: np.ndarray) -> np.ndarray:
     return number
 
 
-def _hermite(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray, u: np.ndarray,
-             dt: float) -> tuple[np.ndarray, np.ndarray]:
+def _hermite(
+    p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray, u: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Cubic Hermite position and velocity at fraction ``u`` of a step of length ``dt``."""
     u2, u3 = u * u, u * u * u
-    pos = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * dt * v0 + (3 * u2 - 2 * u3) * p1 \
+    pos = (
+        (2 * u3 - 3 * u2 + 1) * p0
+        + (u3 - 2 * u2 + u) * dt * v0
+        + (3 * u2 - 2 * u3) * p1
         + (u3 - u2) * dt * v1
-    vel = ((6 * u2 - 6 * u) * p0 + (6 * u - 6 * u2) * p1) / dt + (3 * u2 - 4 * u + 1) * v0 \
+    )
+    vel = (
+        ((6 * u2 - 6 * u) * p0 + (6 * u - 6 * u2) * p1) / dt
+        + (3 * u2 - 4 * u + 1) * v0
         + (3 * u2 - 2 * u) * v1
+    )
     return pos, vel
 
 
@@ -182,8 +222,12 @@ def _track_names(kinds: np.ndarray, uid: np.ndarray, number: np.ndarray) -> np.n
     return np.asarray(names, dtype=str)
 
 
-def _observe(world: World, rec: Recording, t_s: np.ndarray, range_m: float,
-             ) -> tuple[TrackIndex, list[np.ndarray]]:
+def _observe(
+    world: World,
+    rec: Recording,
+    t_s: np.ndarray,
+    range_m: float,
+) -> tuple[TrackIndex, list[np.ndarray]]:
     """All runs and all interpolated observations (run ids global over the groups)."""
     gs = groups(world, rec)
     ego_xy = np.stack([gs[0].x[:, 0], gs[0].y[:, 0]], axis=1)
@@ -200,13 +244,15 @@ def _observe(world: World, rec: Recording, t_s: np.ndarray, range_m: float,
         lasts.append(last)
         offset += len(uid)
     uid, first = np.concatenate(uids), np.concatenate(firsts)
-    tix = TrackIndex(uid=uid, number=_number_runs(uid, first), first_s=first,
-                     last_s=np.concatenate(lasts))
+    tix = TrackIndex(
+        uid=uid, number=_number_runs(uid, first), first_s=first, last_s=np.concatenate(lasts)
+    )
     return tix, [np.concatenate([p[i] for p in parts]) for i in range(7)]
 
 
-def render_tracks(world: World, rec: Recording, t_s: np.ndarray, t0_ns: int, range_m: float,
-                  noise: Noise) -> tuple[RawTracks, TrackIndex, np.ndarray]:
+def render_tracks(
+    world: World, rec: Recording, t_s: np.ndarray, t0_ns: int, range_m: float, noise: Noise
+) -> tuple[RawTracks, TrackIndex, np.ndarray]:
     """Observations of every visible agent at the (K,) output times ``t_s`` (log seconds).
 
     Returns the tracks, the run index and (T,) the run of each track.
@@ -228,11 +274,18 @@ def render_tracks(world: World, rec: Recording, t_s: np.ndarray, t0_ns: int, ran
     reg, uids = rec.registry, tix.uid[used]
     kinds = np.asarray(reg.kind, dtype=np.int8)
     tracks = RawTracks(
-        track_id=_track_names(kinds, uids, tix.number[used]), track_type=kinds[uids],
-        is_ego=uids == 0, length_m=np.asarray(reg.length_m, dtype=np.float32)[uids],
+        track_id=_track_names(kinds, uids, tix.number[used]),
+        track_type=kinds[uids],
+        is_ego=uids == 0,
+        length_m=np.asarray(reg.length_m, dtype=np.float32)[uids],
         width_m=np.asarray(reg.width_m, dtype=np.float32)[uids],
-        size_default=np.zeros(len(uids), bool), track_index=track.astype(np.int32),
+        size_default=np.zeros(len(uids), bool),
+        track_index=track.astype(np.int32),
         time_ns=t0_ns + np.round(t_s[k] * 1e9).astype(np.int64),
-        x_m=x, y_m=y, heading_rad=h, vx_mps=vx, vy_mps=vy,
+        x_m=x,
+        y_m=y,
+        heading_rad=h,
+        vx_mps=vx,
+        vy_mps=vy,
     )
     return tracks, tix, used

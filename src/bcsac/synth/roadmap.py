@@ -116,8 +116,15 @@ def _edges(world: World, step_m: float, feats: list) -> None:
 def _crosswalks_and_stops(world: World, feats: list) -> None:
     lay, curves = world.layout, world.curves
     for x in range(len(world.cr_cw)):
-        s = np.array([world.cr_s_in[x], world.cr_s_out[x], world.cr_s_out[x], world.cr_s_in[x],
-                      world.cr_s_in[x]])
+        s = np.array(
+            [
+                world.cr_s_in[x],
+                world.cr_s_out[x],
+                world.cr_s_out[x],
+                world.cr_s_in[x],
+                world.cr_s_in[x],
+            ]
+        )
         d = lay.half_width_m + np.array([0.0, 0.0, lay.walk_w, lay.walk_w, 0.0])
         xy = np.stack(curves.place(np.full(5, world.cr_cw[x]), s, d), axis=1)
         feats.append((CROSSWALK_ID_BASE + x, MapFeatureType.CROSSWALK, xy, []))
@@ -148,8 +155,9 @@ def build_map(world: World, step_m: float) -> MapBuild:
     return MapBuild(raw=raw, incoming_lane_id=incoming)
 
 
-def build_lights(world: World, plan: SignalPlan, incoming_lane_id: np.ndarray, t_s: np.ndarray,
-                 t_ns: np.ndarray) -> RawLights:
+def build_lights(
+    world: World, plan: SignalPlan, incoming_lane_id: np.ndarray, t_s: np.ndarray, t_ns: np.ndarray
+) -> RawLights:
     """One head per (approach, driving lane) at its stop point, observed at every time in ``t_s``
     ((K,) log seconds, with their (K,) int64 timestamps ``t_ns``)."""
     lay = world.layout

@@ -166,10 +166,24 @@ def _perceive(st: _State, view: MoverView, light_ap: np.ndarray) -> None:
 
 
 def _context(st: _State, view: MoverView, lead_gap: np.ndarray, t_s: float) -> StepContext:
-    return StepContext(world=st.world, plan=st.plan, mv=st.mv, view=view, table=st.table.table,
-                       sig=st.sig, lead_gap=lead_gap, lead_slot=st.cons.lead_slot, peds=st.peds,
-                       parked=st.parked, gaps=st.gaps, reg=st.reg, rng=st.streams.hazards, t_s=t_s,
-                       ego=st.ego, end_s=st.end_s)
+    return StepContext(
+        world=st.world,
+        plan=st.plan,
+        mv=st.mv,
+        view=view,
+        table=st.table.table,
+        sig=st.sig,
+        lead_gap=lead_gap,
+        lead_slot=st.cons.lead_slot,
+        peds=st.peds,
+        parked=st.parked,
+        gaps=st.gaps,
+        reg=st.reg,
+        rng=st.streams.hazards,
+        t_s=t_s,
+        ego=st.ego,
+        end_s=st.end_s,
+    )
 
 
 def _ped_step(st: _State, i: int, rec: _Recorder | None, view: MoverView) -> None:
@@ -208,15 +222,27 @@ def _step(st: _State, i: int, rec: _Recorder | None) -> None:
         gone = despawn(w, mv)
         if len(gone):
             st.cons.lead_slot[np.isin(st.cons.lead_slot, gone)] = -1
-        spawn_at_entries(w, mv, st.reg, st.table.table, rng,
-                         st.dens.entry_rate_per_lane_s * st.dens.factor,
-                         st.dens.bike_entry_rate_s * st.dens.factor, dt_slow)
+        spawn_at_entries(
+            w,
+            mv,
+            st.reg,
+            st.table.table,
+            rng,
+            st.dens.entry_rate_per_lane_s * st.dens.factor,
+            st.dens.bike_entry_rate_s * st.dens.factor,
+            dt_slow,
+        )
 
 
 def _empty_table(world: World, mv: Movers) -> MoverTable:
-    view = MoverView(s_mod=np.zeros(0), d_m=np.zeros(0), slope=np.zeros(0),
-                     group=np.zeros(0, np.int64), stretch=np.ones(0),
-                     piece=np.zeros(0, np.int64))
+    view = MoverView(
+        s_mod=np.zeros(0),
+        d_m=np.zeros(0),
+        slope=np.zeros(0),
+        group=np.zeros(0, np.int64),
+        stretch=np.ones(0),
+        piece=np.zeros(0, np.int64),
+    )
     stub = Movers.allocate(0)
     return mover_table(world, stub, view, Obstacles.empty(), Obstacles.empty())
 
@@ -228,8 +254,16 @@ def _approach_lights(world: World, light: np.ndarray) -> np.ndarray:
     return np.concatenate([light[:, world.ap_inter, world.ap_phase], green], axis=1)
 
 
-def simulate(world: World, plan: SignalPlan, dens: Densities, hazards: HazardLog, streams: Streams,
-             duration_s: float, warmup_s: float, rate_hz: float) -> Recording:
+def simulate(
+    world: World,
+    plan: SignalPlan,
+    dens: Densities,
+    hazards: HazardLog,
+    streams: Streams,
+    duration_s: float,
+    warmup_s: float,
+    rate_hz: float,
+) -> Recording:
     """Run warm-up and log; record from ``t = 0`` to a little past ``duration``."""
     dt = 1.0 / rate_hz
     perceive_every = max(1, int(round(rate_hz / PERCEIVE_HZ)))
@@ -240,24 +274,57 @@ def simulate(world: World, plan: SignalPlan, dens: Densities, hazards: HazardLog
     n_rec = max(int(np.ceil(duration_s * rate_hz - 1e-9)) + 2, ped_every * (n_ped - 1) + 1)
     t_all = np.arange(-n_warm, n_rec) * dt
     light = plan.state(t_all)
-    st = _State(world=world, plan=plan, dens=dens, mv=mv, peds=peds, parked=parked, reg=reg,
-                ego=EgoModel.sample(streams.ego), hazards=hazards, streams=streams, dt_s=dt,
-                ped_every=ped_every, perceive_every=perceive_every,
-                gaps=gap_table(world, parked), n_warm=n_warm,
-                light=light, green_left=plan.green_s - plan.time_in_phase(t_all),
-                light_ap=_approach_lights(world, light), ped_obs=Obstacles.empty(),
-                end_s=duration_s - 1.0,
-                cons=Constraints.none(mv.capacity), table=_empty_table(world, mv),
-                sig=SignalInfo.none(mv.capacity))
+    st = _State(
+        world=world,
+        plan=plan,
+        dens=dens,
+        mv=mv,
+        peds=peds,
+        parked=parked,
+        reg=reg,
+        ego=EgoModel.sample(streams.ego),
+        hazards=hazards,
+        streams=streams,
+        dt_s=dt,
+        ped_every=ped_every,
+        perceive_every=perceive_every,
+        gaps=gap_table(world, parked),
+        n_warm=n_warm,
+        light=light,
+        green_left=plan.green_s - plan.time_in_phase(t_all),
+        light_ap=_approach_lights(world, light),
+        ped_obs=Obstacles.empty(),
+        end_s=duration_s - 1.0,
+        cons=Constraints.none(mv.capacity),
+        table=_empty_table(world, mv),
+        sig=SignalInfo.none(mv.capacity),
+    )
     rec = _Recorder(n_rec, mv.capacity, n_ped, peds.capacity)
     for i in range(-n_warm, n_rec):
         _step(st, i, rec if i >= 0 else None)
-    logger.debug("simulated %d agents (%d parked), %d hazards", len(reg), len(parked.uid),
-                 len(hazards.happened))
+    logger.debug(
+        "simulated %d agents (%d parked), %d hazards",
+        len(reg),
+        len(parked.uid),
+        len(hazards.happened),
+    )
     return Recording(
-        dt_s=dt, ped_dt_s=dt * ped_every, mover_uid=rec.m_uid, mover_cw=rec.m_cw,
-        mover_s=rec.m["s"], mover_d=rec.m["d"], mover_v=rec.m["v"], mover_slope=rec.m["slope"],
-        ped_uid=rec.p_uid, ped_cw=rec.p_cw, ped_s=rec.p["s"], ped_d=rec.p["d"],
-        ped_s_dot=rec.p["s_dot"], ped_d_dot=rec.p["d_dot"], ped_heading_rel=rec.p["hrel"],
-        parked=parked, registry=reg, hazards=hazards.happened,
+        dt_s=dt,
+        ped_dt_s=dt * ped_every,
+        mover_uid=rec.m_uid,
+        mover_cw=rec.m_cw,
+        mover_s=rec.m["s"],
+        mover_d=rec.m["d"],
+        mover_v=rec.m["v"],
+        mover_slope=rec.m["slope"],
+        ped_uid=rec.p_uid,
+        ped_cw=rec.p_cw,
+        ped_s=rec.p["s"],
+        ped_d=rec.p["d"],
+        ped_s_dot=rec.p["s_dot"],
+        ped_d_dot=rec.p["d_dot"],
+        ped_heading_rel=rec.p["hrel"],
+        parked=parked,
+        registry=reg,
+        hazards=hazards.happened,
     )

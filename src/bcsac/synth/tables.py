@@ -36,8 +36,14 @@ class LaneTable:
     """(G,) float64: lap length of each group (``inf`` on open carriageways)."""
 
     @staticmethod
-    def build(group: np.ndarray, s_m: np.ndarray, half_len_m: np.ndarray, v_mps: np.ndarray,
-              owner: np.ndarray, wrap_m: np.ndarray) -> LaneTable:
+    def build(
+        group: np.ndarray,
+        s_m: np.ndarray,
+        half_len_m: np.ndarray,
+        v_mps: np.ndarray,
+        owner: np.ndarray,
+        wrap_m: np.ndarray,
+    ) -> LaneTable:
         """Sort (E,) entries; ``s`` must already be wrapped into ``[0, wrap)``."""
         key = group * GROUP_KEY + s_m
         order = np.argsort(key, kind="stable")

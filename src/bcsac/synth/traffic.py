@@ -75,8 +75,13 @@ class EgoModel:
     @staticmethod
     def sample(rng: np.random.Generator) -> EgoModel:
         wobble = np.stack(
-            [rng.uniform(0.03, 0.08, 3), 2 * np.pi / rng.uniform(60.0, 250.0, 3),
-             rng.uniform(0, 2 * np.pi, 3)], axis=1)
+            [
+                rng.uniform(0.03, 0.08, 3),
+                2 * np.pi / rng.uniform(60.0, 250.0, 3),
+                rng.uniform(0, 2 * np.pi, 3),
+            ],
+            axis=1,
+        )
         return EgoModel(wobble=wobble, noise=np.zeros(1), distracted=np.full(2, -np.inf))
 
     def distract(self, start_s: float, duration_s: float) -> None:
@@ -171,8 +176,9 @@ class MoverTable:
     """(Q,) wrapped arc lengths of the fronts."""
 
 
-def mover_table(world: World, mv: Movers, view: MoverView, walls_: Obstacles,
-                peds: Obstacles) -> MoverTable:
+def mover_table(
+    world: World, mv: Movers, view: MoverView, walls_: Obstacles, peds: Obstacles
+) -> MoverTable:
     """One lane table of movers (lane changers occupy both lanes), walls and pedestrian obstacles;
     kind ``k`` lives in groups shifted by ``k * (G + 1)``."""
     n1 = world.layout.n_lanes + 1
@@ -188,20 +194,28 @@ def mover_table(world: World, mv: Movers, view: MoverView, walls_: Obstacles,
     n_obs = len(walls_.group) + len(peds.group)
     table = LaneTable.build(
         np.concatenate([group, walls_.group + g1, peds.group + 2 * g1]),
-        np.concatenate([s, walls_.s_m, peds.s_m]), np.concatenate([half, np.zeros(n_obs)]),
-        np.concatenate([v, np.zeros(n_obs)]), np.concatenate([idx, np.full(n_obs, -1)]),
-        world.kind_group_wrap_m)
+        np.concatenate([s, walls_.s_m, peds.s_m]),
+        np.concatenate([half, np.zeros(n_obs)]),
+        np.concatenate([v, np.zeros(n_obs)]),
+        np.concatenate([idx, np.full(n_obs, -1)]),
+        world.kind_group_wrap_m,
+    )
     return MoverTable(table=table, sec=sec, group=group, s_m=s, front_m=s + half)
 
 
-def constraint_gaps(world: World, mt: MoverTable, capacity: int,
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def constraint_gaps(
+    world: World,
+    mt: MoverTable,
+    capacity: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gap to, speed of and slot of the nearest mover / wall / pedestrian ahead in any lane a
     mover occupies: (3, M) each (``inf`` gap, slot -1 where none)."""
     g1 = world.n_cw * (world.layout.n_lanes + 1) + 1
     q = len(mt.group)
-    row, rear = mt.table.ahead(np.concatenate([mt.group, mt.group + g1, mt.group + 2 * g1]),
-                               np.concatenate([mt.s_m, mt.s_m, mt.s_m]))
+    row, rear = mt.table.ahead(
+        np.concatenate([mt.group, mt.group + g1, mt.group + 2 * g1]),
+        np.concatenate([mt.s_m, mt.s_m, mt.s_m]),
+    )
     gap = rear.reshape(KINDS, q) - mt.front_m
     row = row.reshape(KINDS, q)
     if len(mt.sec) == 0:
@@ -262,8 +276,9 @@ def signal_constraint(world: World, mv: Movers, light_ap: np.ndarray) -> SignalI
     dist = mv.next_stop_m - front
     state = light_ap[ap_n]
     pending = (ap_n >= 0) & (state != LightState.GREEN) & (mv.commit != ap_n) & ~mv.runner
-    commit_now = pending & (state == LightState.YELLOW) & (
-        dist < mv.v_mps**2 / (2 * mv.b_commit_mps2))
+    commit_now = (
+        pending & (state == LightState.YELLOW) & (dist < mv.v_mps**2 / (2 * mv.b_commit_mps2))
+    )
     if commit_now.any():
         mv.commit[commit_now] = ap_n[commit_now]
     must_stop = pending & ~commit_now
@@ -274,8 +289,11 @@ def signal_constraint(world: World, mv: Movers, light_ap: np.ndarray) -> SignalI
 
 def walls(world: World, mv: Movers, view: MoverView, sig: SignalInfo) -> Obstacles:
     """Walls across the crossing road for movers inside, or committed to, an intersection."""
-    approaching = (mv.commit == mv.next_ap) & (mv.next_ap >= 0) & (
-        sig.dist_next_m < np.maximum(30.0, 3.0 * mv.v_mps))
+    approaching = (
+        (mv.commit == mv.next_ap)
+        & (mv.next_ap >= 0)
+        & (sig.dist_next_m < np.maximum(30.0, 3.0 * mv.v_mps))
+    )
     src = np.flatnonzero(mv.active & (sig.in_box | approaching))
     if len(src) == 0:
         return Obstacles.empty()
@@ -322,12 +340,14 @@ class Constraints:
     @staticmethod
     def none(capacity: int) -> Constraints:
         inf = np.full(capacity, np.inf)
-        return Constraints(np.full(capacity, -1), np.zeros(capacity), inf, inf.copy(),
-                           np.zeros(capacity, bool))
+        return Constraints(
+            np.full(capacity, -1), np.zeros(capacity), inf, inf.copy(), np.zeros(capacity, bool)
+        )
 
 
-def perceive(world: World, mv: Movers, view: MoverView, sig: SignalInfo, walls_: Obstacles,
-             peds: Obstacles) -> tuple[Constraints, MoverTable]:
+def perceive(
+    world: World, mv: Movers, view: MoverView, sig: SignalInfo, walls_: Obstacles, peds: Obstacles
+) -> tuple[Constraints, MoverTable]:
     """Find every mover's leader and nearest wall / pedestrian obstacle in the lanes it uses."""
     mt = mover_table(world, mv, view, walls_, peds)
     gap, _, slot = constraint_gaps(world, mt, mv.capacity)
@@ -337,9 +357,13 @@ def perceive(world: World, mv: Movers, view: MoverView, sig: SignalInfo, walls_:
     shift = np.where(lead >= 0, gap[0] - (mv.s_m[ls] - mv.half_len_m[ls] - front), 0.0)
     heeds_walls = ~mv.runner & ~sig.in_box
     heeds_walls[_EGO] = not mv.runner[_EGO]
-    cons = Constraints(lead_slot=lead, lead_shift_m=shift,
-                       wall_at_m=np.where(heeds_walls, gap[1] + front, np.inf),
-                       ped_at_m=gap[2] + front, must_stop=np.isfinite(sig.gap_m))
+    cons = Constraints(
+        lead_slot=lead,
+        lead_shift_m=shift,
+        wall_at_m=np.where(heeds_walls, gap[1] + front, np.inf),
+        ped_at_m=gap[2] + front,
+        must_stop=np.isfinite(sig.gap_m),
+    )
     return cons, mt
 
 
@@ -367,8 +391,17 @@ def _idm(mv: Movers, v0_eff: np.ndarray, gaps: np.ndarray, v_ahead: np.ndarray) 
     return np.maximum(a, -mv.b_max_mps2)
 
 
-def accelerate(world: World, mv: Movers, view: MoverView, gaps: np.ndarray, v_ahead: np.ndarray,
-               ego: EgoModel, t_s: float, dt_s: float, rng: np.random.Generator) -> None:
+def accelerate(
+    world: World,
+    mv: Movers,
+    view: MoverView,
+    gaps: np.ndarray,
+    v_ahead: np.ndarray,
+    ego: EgoModel,
+    t_s: float,
+    dt_s: float,
+    rng: np.random.Generator,
+) -> None:
     """Advance speeds and arc lengths one step (IDM, forced accelerations, the ego's lag)."""
     v0_eff = np.minimum(mv.v0_mps, world.speed_limit(mv.cw, mv.lane, view.s_mod))
     a = _idm(mv, v0_eff, gaps, v_ahead)
@@ -385,14 +418,21 @@ def accelerate(world: World, mv: Movers, view: MoverView, gaps: np.ndarray, v_ah
     mv.acc_mps2[_EGO] = a_ego
     a[_EGO] = a_ego + ego.noise[0] * min(1.0, mv.v_mps[_EGO] / 3.0)
     v_new = np.maximum(mv.v_mps + a * dt_s, 0.0)
-    moved = world.curves.advance(view.piece, mv.s_m, view.s_mod, view.d_m,
-                                 0.5 * (mv.v_mps + v_new) * dt_s)
+    moved = world.curves.advance(
+        view.piece, mv.s_m, view.s_mod, view.d_m, 0.5 * (mv.v_mps + v_new) * dt_s
+    )
     mv.s_m[:] = np.where(mv.active, moved, mv.s_m)
     mv.v_mps[:] = np.where(mv.active, v_new, 0.0)
 
 
-def start_lane_change(world: World, mv: Movers, view: MoverView, slots: np.ndarray,
-                      target: np.ndarray, duration_s: np.ndarray) -> None:
+def start_lane_change(
+    world: World,
+    mv: Movers,
+    view: MoverView,
+    slots: np.ndarray,
+    target: np.ndarray,
+    duration_s: np.ndarray,
+) -> None:
     """Begin a smooth lane change of ``slots`` into lanes ``target``, lasting ~``duration_s``."""
     mv.lc_on[slots] = True
     mv.lane_from[slots] = mv.lane[slots]
@@ -407,9 +447,17 @@ def start_lane_change(world: World, mv: Movers, view: MoverView, slots: np.ndarr
         mv.lc_d0_m[_EGO] = world.lane_d_table[mv.lane_from[_EGO]]
 
 
-def lane_change_decisions(world: World, mv: Movers, view: MoverView, table: LaneTable,
-                          lead_gap: np.ndarray, lead_v: np.ndarray, sig: SignalInfo,
-                          rng: np.random.Generator, dt_s: float) -> None:
+def lane_change_decisions(
+    world: World,
+    mv: Movers,
+    view: MoverView,
+    table: LaneTable,
+    lead_gap: np.ndarray,
+    lead_v: np.ndarray,
+    sig: SignalInfo,
+    rng: np.random.Generator,
+    dt_s: float,
+) -> None:
     """Occasional lane changes: MOBIL-like incentive, gap acceptance (stricter for the ego)."""
     n = world.layout.n_lanes
     rate = np.where(np.arange(mv.capacity) == _EGO, 1 / 60.0, 1 / 25.0)
@@ -432,7 +480,7 @@ def lane_change_decisions(world: World, mv: Movers, view: MoverView, table: Lane
     gap_l = rear_l - (s + half)
     gap_f = (s - half) - front_f
     v_f = table.v_mps[row_f]
-    safe = (gap_l > margin * np.maximum(8.0, 0.8 * v + 2.0 * (v - table.v_mps[row_l])))
+    safe = gap_l > margin * np.maximum(8.0, 0.8 * v + 2.0 * (v - table.v_mps[row_l]))
     safe &= gap_f > margin * np.maximum(8.0, 0.8 * v_f + 2.0 * (v_f - v))
     slow_leader = (lead_gap[slots] < 50.0) & (lead_v[slots] < mv.v0_mps[slots] - 1.0)
     want = slow_leader & (gap_l > lead_gap[slots] + 10.0) | (rng.random(len(slots)) < 0.25) & ~ego
@@ -445,24 +493,57 @@ def sample_drivers(kind: str, n: int, rng: np.random.Generator) -> dict[str, np.
     """IDM parameters and box sizes for ``n`` new movers of ``kind`` (vehicle, cyclist, ego)."""
     u = lambda lo, hi: rng.uniform(lo, hi, n)  # noqa: E731
     if kind == "cyclist":
-        return dict(length=u(1.7, 1.9), width=u(0.6, 0.8), v0=u(4.0, 6.5), headway=u(1.0, 1.5),
-                    a_max=u(0.6, 1.0), b_comf=u(1.2, 1.8), gap0=u(1.5, 2.5), b_max=np.full(n, 4.0),
-                    bias=u(-0.15, 0.15))
+        return dict(
+            length=u(1.7, 1.9),
+            width=u(0.6, 0.8),
+            v0=u(4.0, 6.5),
+            headway=u(1.0, 1.5),
+            a_max=u(0.6, 1.0),
+            b_comf=u(1.2, 1.8),
+            gap0=u(1.5, 2.5),
+            b_max=np.full(n, 4.0),
+            bias=u(-0.15, 0.15),
+        )
     if kind == "ego":
-        return dict(length=np.full(n, 4.85), width=np.full(n, 1.95), v0=u(10.5, 12.5),
-                    headway=u(1.7, 2.0), a_max=u(1.0, 1.4), b_comf=u(1.6, 2.0), gap0=u(2.5, 3.5),
-                    b_max=np.full(n, 7.5), bias=np.zeros(n),
-                    b_commit=np.full(n, _EGO_COMMIT_DECEL_MPS2))
+        return dict(
+            length=np.full(n, 4.85),
+            width=np.full(n, 1.95),
+            v0=u(10.5, 12.5),
+            headway=u(1.7, 2.0),
+            a_max=u(1.0, 1.4),
+            b_comf=u(1.6, 2.0),
+            gap0=u(2.5, 3.5),
+            b_max=np.full(n, 7.5),
+            bias=np.zeros(n),
+            b_commit=np.full(n, _EGO_COMMIT_DECEL_MPS2),
+        )
     length = u(4.0, 5.2)
     width = np.clip(1.8 + (length - 4.0) / 1.2 * 0.3 + rng.normal(0, 0.04, n), 1.8, 2.1)
-    return dict(length=length, width=width, v0=np.clip(rng.normal(12.5, 1.5, n), 9.0, 16.0),
-                headway=u(1.0, 1.8), a_max=u(1.0, 2.0), b_comf=u(1.5, 2.5), gap0=u(1.5, 3.0),
-                b_max=np.full(n, 8.0), bias=u(-0.2, 0.2))
+    return dict(
+        length=length,
+        width=width,
+        v0=np.clip(rng.normal(12.5, 1.5, n), 9.0, 16.0),
+        headway=u(1.0, 1.8),
+        a_max=u(1.0, 2.0),
+        b_comf=u(1.5, 2.5),
+        gap0=u(1.5, 3.0),
+        b_max=np.full(n, 8.0),
+        bias=u(-0.2, 0.2),
+    )
 
 
-def place_movers(mv: Movers, reg: Registry, slots: np.ndarray, params: dict[str, np.ndarray],
-                 cw: np.ndarray, lane: np.ndarray, s_m: np.ndarray, v_mps: np.ndarray,
-                 cyclist: bool, world: World) -> np.ndarray:
+def place_movers(
+    mv: Movers,
+    reg: Registry,
+    slots: np.ndarray,
+    params: dict[str, np.ndarray],
+    cw: np.ndarray,
+    lane: np.ndarray,
+    s_m: np.ndarray,
+    v_mps: np.ndarray,
+    cyclist: bool,
+    world: World,
+) -> np.ndarray:
     """Fill ``slots`` with new movers; returns their uids."""
     kind = AgentType.CYCLIST if cyclist else AgentType.VEHICLE
     uid = reg.add(kind, params["length"], params["width"])
@@ -482,9 +563,16 @@ def place_movers(mv: Movers, reg: Registry, slots: np.ndarray, params: dict[str,
     return uid
 
 
-def spawn_at_entries(world: World, mv: Movers, reg: Registry, table: LaneTable,
-                     rng: np.random.Generator, rate_per_lane_s: float, bike_rate_s: float,
-                     dt_s: float) -> None:
+def spawn_at_entries(
+    world: World,
+    mv: Movers,
+    reg: Registry,
+    table: LaneTable,
+    rng: np.random.Generator,
+    rate_per_lane_s: float,
+    bike_rate_s: float,
+    dt_s: float,
+) -> None:
     """Poisson arrivals at the start of open carriageways, where the entry is clear."""
     n1 = world.layout.n_lanes + 1
     open_cw = np.flatnonzero(~world.curves.closed)

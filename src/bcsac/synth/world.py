@@ -139,8 +139,11 @@ class SortedTable:
     """(C,) float64: curve length if closed, else ``inf``."""
 
     @staticmethod
-    def build(curve: np.ndarray, s_m: np.ndarray, wrap_m: np.ndarray,
-              ) -> tuple[SortedTable, np.ndarray]:
+    def build(
+        curve: np.ndarray,
+        s_m: np.ndarray,
+        wrap_m: np.ndarray,
+    ) -> tuple[SortedTable, np.ndarray]:
         """The table and the permutation that sorted the inputs (row ``i`` is ``order[i]``)."""
         curve = np.asarray(curve, dtype=np.int64)
         key = curve * _KEY + np.asarray(s_m, dtype=np.float64)
@@ -338,8 +341,9 @@ def _cross_map(curves: CurveSet, cw: int, s_ref: float, cw2: int, s2_ref: float)
     return np.array([[t1 @ t2, n1 @ t2], [t1 @ n2, n1 @ n2]])
 
 
-_EMPTY_ROWS = dict(cw=(0,), inter=(0,), phase=(0,), s_x=(0,), ccw=(0, 2), cs0=(0, 2),
-                   m=(0, 2, 2, 2))
+_EMPTY_ROWS = dict(
+    cw=(0,), inter=(0,), phase=(0,), s_x=(0,), ccw=(0, 2), cs0=(0, 2), m=(0, 2, 2, 2)
+)
 """Shapes of the approach / crossing tables when there are no intersections."""
 
 
@@ -356,16 +360,24 @@ def _approach_row(curves: CurveSet, cw: int, xy: np.ndarray, crossing: np.ndarra
     return s_x, cs0, maps
 
 
-def _approaches(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
-                inter_roads: np.ndarray) -> dict[str, np.ndarray]:
+def _approaches(
+    lay: Layout,
+    curves: CurveSet,
+    cw_road: np.ndarray,
+    inter_xy: np.ndarray,
+    inter_roads: np.ndarray,
+) -> dict[str, np.ndarray]:
     rows: dict[str, list] = {k: [] for k in _EMPTY_ROWS}
     for i, (xy, roads) in enumerate(zip(inter_xy, inter_roads, strict=True)):
         for phase, road in enumerate(roads):
             crossing = np.flatnonzero(cw_road == roads[1 - phase])
             for cw in np.flatnonzero(cw_road == road).tolist():
                 s_x, cs0, maps = _approach_row(curves, cw, xy, crossing)
-                for key, value in zip(("cw", "inter", "phase", "s_x", "ccw", "cs0", "m"),
-                                      (cw, i, phase, s_x, crossing, cs0, maps), strict=True):
+                for key, value in zip(
+                    ("cw", "inter", "phase", "s_x", "ccw", "cs0", "m"),
+                    (cw, i, phase, s_x, crossing, cs0, maps),
+                    strict=True,
+                ):
                     rows[key].append(value)
     out = _stack_rows(rows)
     for key in ("cw", "inter", "phase", "ccw"):
@@ -380,8 +392,9 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts, ends, strict=True))
 
 
-def _sidewalk_crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray,
-                        inter_xy: np.ndarray) -> list[tuple[int, float, float, int]]:
+def _sidewalk_crossings(
+    lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray
+) -> list[tuple[int, float, float, int]]:
     """(cw, s_in, s_out, crossed_road) where each carriageway's right sidewalk crosses a road."""
     out = []
     step = 0.05
@@ -395,8 +408,13 @@ def _sidewalk_crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray,
     return out
 
 
-def _crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
-               inter_roads: np.ndarray) -> dict[str, np.ndarray]:
+def _crossings(
+    lay: Layout,
+    curves: CurveSet,
+    cw_road: np.ndarray,
+    inter_xy: np.ndarray,
+    inter_roads: np.ndarray,
+) -> dict[str, np.ndarray]:
     keys = ("cw", "s_in", "s_out", "inter", "phase", "ccw", "cs0", "m", "s_mid")
     rows: dict[str, list] = {k: [] for k in keys}
     for cw, s_in, s_out, road in _sidewalk_crossings(lay, curves, cw_road, inter_xy):
@@ -407,8 +425,9 @@ def _crossings(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.
         _, cs0, _ = _approach_row(curves, int(crossed[0]), inter_xy[inter], crossed)
         maps = [_cross_map(curves, cw, s_mid, int(c), s) for c, s in zip(crossed, cs0, strict=True)]
         phase = int(np.flatnonzero(inter_roads[inter] == cw_road[cw])[0])
-        for key, value in zip(keys, (cw, s_in, s_out, inter, phase, crossed, cs0, maps, s_mid),
-                              strict=True):
+        for key, value in zip(
+            keys, (cw, s_in, s_out, inter, phase, crossed, cs0, maps, s_mid), strict=True
+        ):
             rows[key].append(value)
     out = _stack_rows(rows)
     for key in ("cw", "inter", "phase", "ccw"):
@@ -477,39 +496,62 @@ def _pad(a: np.ndarray, value: float) -> np.ndarray:
     return np.append(a, value).astype(a.dtype if a.size else type(value))
 
 
-def _approach_fields(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
-                     inter_roads: np.ndarray) -> dict:
+def _approach_fields(
+    lay: Layout,
+    curves: CurveSet,
+    cw_road: np.ndarray,
+    inter_xy: np.ndarray,
+    inter_roads: np.ndarray,
+) -> dict:
     ap = _approaches(lay, curves, cw_road, inter_xy, inter_roads)
     stop_back = lay.half_width_m + lay.walk_w + 1.0
     s_stop = (ap["s_x"] - stop_back).astype(np.float64)
     stops, stop_order = SortedTable.build(ap["cw"], curves.wrap(ap["cw"], s_stop), curves.wrap_m)
     ap_follow, ap_follow_m = _chain_order(stops, stop_order)
     return dict(
-        ap_cw=ap["cw"].astype(np.int64), ap_inter=ap["inter"].astype(np.int64),
-        ap_phase=ap["phase"].astype(np.int64), ap_s_x=ap["s_x"].astype(np.float64),
-        ap_s_stop=s_stop, ap_s_exit=(ap["s_x"] + lay.half_width_m).astype(np.float64),
-        ap_cross_cw=ap["ccw"].astype(np.int64), ap_cross_s0=ap["cs0"].astype(np.float64),
-        ap_cross_m=ap["m"].astype(np.float64), stops=stops,
-        stop_ap=_pad(stop_order.astype(np.int64), -1), ap_follow=ap_follow, ap_follow_m=ap_follow_m,
+        ap_cw=ap["cw"].astype(np.int64),
+        ap_inter=ap["inter"].astype(np.int64),
+        ap_phase=ap["phase"].astype(np.int64),
+        ap_s_x=ap["s_x"].astype(np.float64),
+        ap_s_stop=s_stop,
+        ap_s_exit=(ap["s_x"] + lay.half_width_m).astype(np.float64),
+        ap_cross_cw=ap["ccw"].astype(np.int64),
+        ap_cross_s0=ap["cs0"].astype(np.float64),
+        ap_cross_m=ap["m"].astype(np.float64),
+        stops=stops,
+        stop_ap=_pad(stop_order.astype(np.int64), -1),
+        ap_follow=ap_follow,
+        ap_follow_m=ap_follow_m,
         ap_box_len_m=np.full(len(s_stop) + 1, lay.half_width_m + stop_back),
     )
 
 
-def _crossing_fields(lay: Layout, curves: CurveSet, cw_road: np.ndarray, inter_xy: np.ndarray,
-                     inter_roads: np.ndarray) -> dict:
+def _crossing_fields(
+    lay: Layout,
+    curves: CurveSet,
+    cw_road: np.ndarray,
+    inter_xy: np.ndarray,
+    inter_roads: np.ndarray,
+) -> dict:
     cr = _crossings(lay, curves, cw_road, inter_xy, inter_roads)
     crossings, cr_order = SortedTable.build(cr["cw"], cr["s_in"], curves.wrap_m)
     cr_next, cr_next_m = _chain_order(crossings, cr_order)
     cr_prev, cr_prev_m = _reverse_order(cr_next, cr_next_m)
     return dict(
-        cr_cw=cr["cw"].astype(np.int64), cr_s_in=_pad(cr["s_in"].astype(np.float64), 0.0),
+        cr_cw=cr["cw"].astype(np.int64),
+        cr_s_in=_pad(cr["s_in"].astype(np.float64), 0.0),
         cr_s_out=_pad(cr["s_out"].astype(np.float64), 0.0),
         cr_inter=_pad(cr["inter"].astype(np.int64), 0),
         cr_phase=_pad(cr["phase"].astype(np.int64), 0),
-        cr_cross_cw=cr["ccw"].astype(np.int64), cr_cross_s0=cr["cs0"].astype(np.float64),
-        cr_cross_m=cr["m"].astype(np.float64), cr_s_mid=_pad(cr["s_mid"].astype(np.float64), 0.0),
-        crossings=crossings, crossing_row=_pad(cr_order.astype(np.int64), -1),
-        cr_next=_pad(cr_next, -1), cr_next_m=_pad(cr_next_m, np.inf), cr_prev=_pad(cr_prev, -1),
+        cr_cross_cw=cr["ccw"].astype(np.int64),
+        cr_cross_s0=cr["cs0"].astype(np.float64),
+        cr_cross_m=cr["m"].astype(np.float64),
+        cr_s_mid=_pad(cr["s_mid"].astype(np.float64), 0.0),
+        crossings=crossings,
+        crossing_row=_pad(cr_order.astype(np.int64), -1),
+        cr_next=_pad(cr_next, -1),
+        cr_next_m=_pad(cr_next_m, np.inf),
+        cr_prev=_pad(cr_prev, -1),
         cr_prev_m=_pad(cr_prev_m, np.inf),
     )
 
@@ -520,8 +562,14 @@ def _build_world(lay: Layout) -> World:
     inter_xy, inter_roads = _intersections(lay)
     profile, profile_offset = _profiles(lay, curves)
     return World(
-        layout=lay, curves=curves, cw_road=cw_road, cw_opposite=opposite, inter_xy=inter_xy,
-        inter_roads=inter_roads, profile=profile, profile_offset=profile_offset,
+        layout=lay,
+        curves=curves,
+        cw_road=cw_road,
+        cw_opposite=opposite,
+        inter_xy=inter_xy,
+        inter_roads=inter_roads,
+        profile=profile,
+        profile_offset=profile_offset,
         lane_d_table=lay.lane_d(np.arange(lay.n_lanes + 1)).astype(np.float64),
         walk_group_wrap_m=np.repeat(curves.wrap_m, lay.n_walk_lanes),
         kind_group_wrap_m=np.tile(np.append(np.repeat(curves.wrap_m, lay.n_lanes + 1), np.inf), 3),
