@@ -1,0 +1,42 @@
+"""Every ```python block in the README and docs runs as written."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from bcsac.ingest.formats import write_mcap
+from bcsac.ingest.pipeline import ingest
+from tests.logs import make_log
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = re.compile(r"```python\n(.*?)```", re.S)
+
+
+def _blocks(doc: str) -> list[str]:
+    return BLOCK.findall((ROOT / doc).read_text())
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder holding a small dataset under both names the docs use (``DS`` and ``ds``)."""
+    root = tmp_path_factory.mktemp("docs")
+    logs = root / "logs"
+    logs.mkdir()
+    for i in range(3):
+        write_mcap(make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}"), logs / f"{i}.mcap")
+    for name in ("DS", "ds"):
+        ingest(logs, root / name)
+    return root
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/dataset.md", "docs/formats.md"])
+def test_python_blocks_run(doc: str, datasets: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    blocks = _blocks(doc)
+    assert blocks, f"{doc} has no python examples"
+    # formats.md reads ../shared relative to the repository; the dataset docs read DS / ds
+    monkeypatch.chdir(ROOT if doc == "docs/formats.md" else datasets)
+    for k, code in enumerate(blocks):
+        exec(compile(code, f"{doc} block {k + 1}", "exec"), {"__name__": "__doc_example__"})
