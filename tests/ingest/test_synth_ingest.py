@@ -56,3 +56,24 @@ def test_10hz_and_20hz_renderings_agree_within_5cm(tmp_path: Path) -> None:
             continue
         err = np.hypot(s10.x_m[:, 0] - s20.x_m[:, 0], s10.y_m[:, 0] - s20.y_m[:, 0])
         assert err.max() < 0.05, f"ego positions differ by up to {err.max():.3f} m"
+
+
+def test_irregular_jittered_rendering_agrees_with_regular_within_5cm(tmp_path: Path) -> None:
+    base = SynthConfig(seed=4, num_logs=1, minutes=0.4, position_noise_m=0.0, heading_noise_rad=0.0)
+    jitter = SynthConfig(**{**base.__dict__, "rate_hz": 12.0, "time_jitter_s": 0.02})
+    write_corpus(tmp_path / "regular", base, "parquet")
+    write_corpus(tmp_path / "jitter", jitter, "parquet")
+    ingest(tmp_path / "regular", tmp_path / "ds_regular")
+    report = ingest(tmp_path / "jitter", tmp_path / "ds_jitter")
+    split = "train" if report.manifest["splits"]["train"]["segments"] else "test"
+    a = load_segments(tmp_path / "ds_regular", split)
+    b = load_segments(tmp_path / "ds_jitter", split)
+    assert a.num_segments == b.num_segments >= 1
+    # the jittered log starts at a slightly different time: compare on common time stamps
+    t_a = a.t0_ns[0] + np.round(np.arange(151) * 1e9 / 15).astype(np.int64)
+    t_b = b.t0_ns[0] + np.round(np.arange(151) * 1e9 / 15).astype(np.int64)
+    xb = np.interp(t_a, t_b, b.x_m[0, 0])
+    yb = np.interp(t_a, t_b, b.y_m[0, 0])
+    inside = (t_a >= t_b[0]) & (t_a <= t_b[-1])
+    err = np.hypot(a.x_m[0, 0][inside] - xb[inside], a.y_m[0, 0][inside] - yb[inside])
+    assert err.max() < 0.05, f"ego positions differ by up to {err.max():.3f} m"
