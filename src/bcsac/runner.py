@@ -60,10 +60,22 @@ def map_shards(
     return _map_pool(fn, items, workers, on_done)
 
 
+def _pool_context(fn: Callable[..., Any]) -> Any:
+    """A forkserver that has already imported ``fn``'s module (workers start in milliseconds and
+    inherit no threads), or plain spawn where forkserver does not exist."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    module = getattr(getattr(fn, "func", fn), "__module__", None)
+    if module and module != "__main__":
+        ctx.set_forkserver_preload([module])
+    return ctx
+
+
 def _map_pool(
     fn: Callable[[T], R], items: Sequence[T], workers: int, on_done: Callable[[int, R], None] | None
 ) -> list[R]:
-    ctx = mp.get_context("spawn")
+    ctx = _pool_context(fn)
     out: dict[int, R] = {}
     with ProcessPoolExecutor(
         max_workers=min(workers, len(items)), mp_context=ctx, initializer=_limit_threads
