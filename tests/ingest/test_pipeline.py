@@ -157,3 +157,11 @@ def test_killed_run_leaves_no_dataset_and_resumes(
     assert not (tmp_path / "ds.partial").exists()
     fresh = ingest(tmp_path / "in", tmp_path / "fresh", cfg)
     assert resumed.manifest["tables"] == fresh.manifest["tables"]
+
+
+def test_dataset_inside_the_log_folder_is_not_read_back(tmp_path: Path) -> None:
+    _good(tmp_path / "in")
+    first = ingest(tmp_path / "in", tmp_path / "in" / "ds")
+    assert first.manifest["rejects"] == []
+    again = ingest(tmp_path / "in", tmp_path / "in" / "ds")
+    assert again.up_to_date

@@ -235,7 +235,7 @@ def ingest(
     """
     cfg = cfg or IngestConfig()
     root, out = Path(root).resolve(), Path(out)
-    units, found_rejects = discover(root)
+    units, found_rejects = _discover_outside(root, out)
     cfg_hash = config_hash(cfg)
     if (out / MANIFEST).is_file():
         manifest = read_manifest(out)
@@ -267,6 +267,19 @@ def ingest(
     write_json_atomic(staging / MANIFEST, manifest)
     publish_dir(staging, out)
     return IngestReport(str(out), False, manifest, sum(r.resumed for r in results))
+
+
+def _discover_outside(root: Path, out: Path) -> tuple[list[InputUnit], list[Reject]]:
+    """discover(root), minus anything inside the dataset being written (``out`` may sit in root)."""
+    units, rejects = discover(root)
+    own = [out.resolve(), out.resolve().with_name(out.name + ".partial")]
+
+    def mine(path: Path) -> bool:
+        return any(path == o or o in path.parents for o in own)
+
+    units = [u for u in units if not mine(Path(u.paths[0]).resolve())]
+    rejects = [r for r in rejects if not mine((root / r.path).resolve())]
+    return units, rejects
 
 
 def _prepare_staging(out: Path, root: Path, cfg_hash: str) -> Path:
