@@ -25,37 +25,75 @@ class Polylines:
     """(P, 2) float64."""
 
 
-def _near_path_pairs(
-    points_xy: np.ndarray, paths_xy: np.ndarray, radius_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """All (segment, point) pairs with the point within ``radius_m`` of that segment's path.
+CHUNK_POINTS = 16
+"""Map vertices per chunk for the coarse pass of :func:`_near_path_pairs`."""
 
-    paths_xy: (S, T, 2). Candidates are the points inside each path's bounding box grown by the
-    radius (a range of the x-sorted points, then a y test); an exact nearest-path-vertex check in
-    one KD-tree, whose third axis keeps segments apart, keeps the true ones.
+
+def _bbox_candidates(
+    xy: np.ndarray, paths_xy: np.ndarray, margin_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(segment, row) pairs with ``xy[row]`` (N, 2) inside segment's path box grown by margin."""
+    n_seg = paths_xy.shape[0]
+    by_x = np.argsort(xy[:, 0], kind="stable")
+    lo_xy = paths_xy.min(axis=1) - margin_m
+    hi_xy = paths_xy.max(axis=1) + margin_m
+    start = np.searchsorted(xy[by_x, 0], lo_xy[:, 0], side="left")
+    count = np.searchsorted(xy[by_x, 0], hi_xy[:, 0], side="right") - start
+    seg = np.repeat(np.arange(n_seg), count)
+    row = by_x[np.arange(seg.shape[0]) + np.repeat(start - (np.cumsum(count) - count), count)]
+    y = xy[row, 1]
+    inside = (y >= lo_xy[seg, 1]) & (y <= hi_xy[seg, 1])
+    return seg[inside], row[inside]
+
+
+def _path_distance(
+    xy: np.ndarray, seg: np.ndarray, paths_xy: np.ndarray, upper_m: float, reach_m: float
+) -> np.ndarray:
+    """(N,) distance from ``xy`` (N, 2) to the nearest vertex of path ``seg`` (inf beyond upper).
+
+    One KD-tree over every path vertex, with a third axis that keeps segments farther apart than
+    any point considered (all lie within ``reach_m`` of their path's bounding box).
     """
     n_seg, n_t, _ = paths_xy.shape
-    by_x = np.argsort(points_xy[:, 0], kind="stable")
-    xs = points_xy[by_x, 0]
-    lo_xy = paths_xy.min(axis=1) - radius_m
-    hi_xy = paths_xy.max(axis=1) + radius_m
-    start = np.searchsorted(xs, lo_xy[:, 0], side="left")
-    count = np.searchsorted(xs, hi_xy[:, 0], side="right") - start
-    seg = np.repeat(np.arange(n_seg), count)
-    point = by_x[np.arange(seg.shape[0]) + np.repeat(start - (np.cumsum(count) - count), count)]
-    y = points_xy[point, 1]
-    inside = (y >= lo_xy[seg, 1]) & (y <= hi_xy[seg, 1])
-    seg, point = seg[inside], point[inside]
-    sep = 10.0 * (radius_m + float(np.ptp(paths_xy)) + 1.0)
-    path_tree = cKDTree(
-        np.column_stack([paths_xy.reshape(-1, 2), np.repeat(np.arange(n_seg) * sep, n_t)])
+    sep = 10.0 * (reach_m + float(np.ptp(paths_xy)) + 1.0)
+    tree = cKDTree(np.column_stack([paths_xy.reshape(-1, 2), np.repeat(np.arange(n_seg) * sep, n_t)]))
+    dist, _ = tree.query(np.column_stack([xy, seg * sep]), k=1, distance_upper_bound=upper_m)
+    return np.asarray(dist)
+
+
+def _near_path_pairs(
+    points_xy: np.ndarray, offsets: np.ndarray, paths_xy: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """All (segment, point) pairs (unsorted) with the point within ``radius_m`` of the ego path.
+
+    points_xy (P, 2) in CSR polylines ``offsets``; paths_xy (S, T, 2). Polylines are cut into
+    chunks of ``CHUNK_POINTS`` vertices with a bounding circle; a chunk wholly inside or outside
+    the radius is decided at once, and only chunks that straddle it test their vertices.
+    """
+    n_points = points_xy.shape[0]
+    local = np.arange(n_points) - np.repeat(offsets[:-1], np.diff(offsets))
+    chunk_start = np.flatnonzero(local % CHUNK_POINTS == 0)
+    chunk_len = np.diff(np.append(chunk_start, n_points))
+    chunk_of_point = np.repeat(np.arange(chunk_start.shape[0]), chunk_len)
+    center = np.add.reduceat(points_xy, chunk_start, axis=0) / chunk_len[:, None]
+    spread = np.maximum.reduceat(
+        np.linalg.norm(points_xy - center[chunk_of_point], axis=1), chunk_start
     )
-    dist, _ = path_tree.query(
-        np.column_stack([points_xy[point], seg * sep]), k=1, distance_upper_bound=radius_m * 1.0001
-    )
-    ok = dist <= radius_m
-    order = np.lexsort((point[ok], seg[ok]))
-    return seg[ok][order], point[ok][order]
+    reach = radius_m + float(spread.max())
+    seg, chunk = _bbox_candidates(center, paths_xy, reach)
+    d = _path_distance(center[chunk], seg, paths_xy, np.inf, reach)
+    whole = d + spread[chunk] <= radius_m
+    part = ~whole & (d - spread[chunk] <= radius_m)
+    pairs = []
+    for mask in (whole, part):
+        n = chunk_len[chunk[mask]]
+        cseg = np.repeat(seg[mask], n)
+        first = np.repeat(chunk_start[chunk[mask]] - (np.cumsum(n) - n), n)
+        pairs.append((cseg, first + np.arange(cseg.shape[0])))
+    (s_in, p_in), (s_cut, p_cut) = pairs
+    near = _path_distance(points_xy[p_cut], s_cut, paths_xy, radius_m * 1.0001, reach)
+    keep = near <= radius_m
+    return np.concatenate([s_in, s_cut[keep]]), np.concatenate([p_in, p_cut[keep]])
 
 
 def clip_map(raw: RawMap, paths_xy: np.ndarray, radius_m: float) -> Polylines:
@@ -68,15 +106,14 @@ def clip_map(raw: RawMap, paths_xy: np.ndarray, radius_m: float) -> Polylines:
     if n_points == 0 or paths_xy.shape[0] == 0:
         return _empty_polylines()
     feature_of_point = np.repeat(np.arange(raw.n_features), np.diff(raw.offsets))
-    seg, point = _near_path_pairs(raw.points_xy, paths_xy, radius_m)
-    # keep one neighbour on each side inside the same feature
-    nb = np.concatenate([point - 1, point, point + 1])
-    nb_seg = np.tile(seg, 3)
-    inside = (nb >= 0) & (nb < n_points)
-    nb, nb_seg = nb[inside], nb_seg[inside]
-    same = feature_of_point[nb] == feature_of_point[np.clip(np.tile(point, 3)[inside], 0, None)]
-    key = np.unique(nb_seg[same] * n_points + nb[same])
-    seg, point = key // n_points, key % n_points
+    near = np.zeros((paths_xy.shape[0], n_points), dtype=bool)
+    near[_near_path_pairs(raw.points_xy, raw.offsets, paths_xy, radius_m)] = True
+    # keep one neighbour on each side inside the same feature: a (S, P) mask, dilated by one
+    same_next = feature_of_point[1:] == feature_of_point[:-1]
+    kept = near.copy()
+    kept[:, 1:] |= near[:, :-1] & same_next
+    kept[:, :-1] |= near[:, 1:] & same_next
+    seg, point = np.nonzero(kept)
     feat = feature_of_point[point]
     brk = np.ones(point.shape[0], dtype=bool)
     brk[1:] = (seg[1:] != seg[:-1]) | (point[1:] != point[:-1] + 1) | (feat[1:] != feat[:-1])
