@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from bcsac.ingest.formats import write_mcap
 from bcsac.schema import RawLog, RawMap, RawTracks
 
 T0_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z
@@ -50,3 +53,13 @@ def make_log(
         successor_ids=np.array([8]),
     )
     return RawLog(log_id=log_id, vehicle_id=vehicle_id, day=day, tracks=tracks, map=raw_map)
+
+
+def write_mcap_logs(root: Path, n: int, duration_s: float, file_prefix: str = "L") -> Path:
+    """Create folder ``root`` holding ``n`` :func:`make_log` logs ``L0, L1, ...`` (vehicles
+    ``veh-0, veh-1, ...``) as ``<file_prefix><i>.mcap``; returns ``root``."""
+    root.mkdir()
+    for i in range(n):
+        log = make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=duration_s)
+        write_mcap(log, root / f"{file_prefix}{i}.mcap")
+    return root

@@ -9,20 +9,14 @@ import pytest
 from typer.testing import CliRunner
 
 from bcsac.cli import app
-from bcsac.ingest.formats import write_mcap
-from tests.logs import make_log
+from tests.logs import write_mcap_logs
 
 runner = CliRunner()
 
 
 @pytest.fixture
 def logs_dir(tmp_path: Path) -> Path:
-    root = tmp_path / "logs"
-    root.mkdir()
-    for i in range(3):
-        write_mcap(
-            make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=30.0), root / f"L{i}.mcap"
-        )
+    root = write_mcap_logs(tmp_path / "logs", 3, duration_s=30.0)
     (root / "junk.bin").write_bytes(b"\x00\x01 not a log")
     return root
 

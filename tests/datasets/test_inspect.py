@@ -15,20 +15,14 @@ import pytest
 from bcsac.datasets import load_segments, read_manifest
 from bcsac.datasets.inspect import dataset_info, validate_dataset
 from bcsac.datasets.io import sha256_file
-from bcsac.ingest.formats import write_mcap
 from bcsac.ingest.pipeline import ingest
 from bcsac.schema import AGENTS_SCHEMA
-from tests.logs import make_log
+from tests.logs import write_mcap_logs
 
 
 @pytest.fixture
 def ds(tmp_path: Path) -> Path:
-    src = tmp_path / "in"
-    src.mkdir()
-    for i in range(4):
-        write_mcap(
-            make_log(log_id=f"L{i}", vehicle_id=f"veh-{i}", duration_s=21.0), src / f"{i}.mcap"
-        )
+    src = write_mcap_logs(tmp_path / "in", 4, duration_s=21.0, file_prefix="")
     ingest(src, tmp_path / "ds")
     return tmp_path / "ds"
 

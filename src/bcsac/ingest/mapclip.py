@@ -56,7 +56,9 @@ def _path_distance(
     """
     n_seg, n_t, _ = paths_xy.shape
     sep = 10.0 * (reach_m + float(np.ptp(paths_xy)) + 1.0)
-    tree = cKDTree(np.column_stack([paths_xy.reshape(-1, 2), np.repeat(np.arange(n_seg) * sep, n_t)]))
+    tree = cKDTree(
+        np.column_stack([paths_xy.reshape(-1, 2), np.repeat(np.arange(n_seg) * sep, n_t)])
+    )
     dist, _ = tree.query(np.column_stack([xy, seg * sep]), k=1, distance_upper_bound=upper_m)
     return np.asarray(dist)
 

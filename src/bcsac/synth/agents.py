@@ -44,8 +44,30 @@ def _zeros(n: int, dtype: type = np.float64) -> np.ndarray:
     return np.zeros(n, dtype=dtype)
 
 
+def _zeroed_fields(
+    cls: type, capacity: int, ints: set[str], bools: set[str]
+) -> dict[str, np.ndarray]:
+    """(capacity,) zeros for every field of dataclass ``cls``: int64 for the fields in ``ints``,
+    bool for those in ``bools``, float64 for the rest."""
+    kwargs = {}
+    for f in fields(cls):
+        dtype = np.int64 if f.name in ints else bool if f.name in bools else np.float64
+        kwargs[f.name] = _zeros(capacity, dtype)
+    return kwargs
+
+
+class _Pool:
+    """A fixed number of slots; ``active`` marks the ones holding an agent."""
+
+    active: np.ndarray
+
+    @property
+    def capacity(self) -> int:
+        return int(self.active.shape[0])
+
+
 @dataclass(frozen=True)
-class Movers:
+class Movers(_Pool):
     """Longitudinally simulated agents (ego in slot 0, vehicles, cyclists): IDM along a lane.
 
     All arrays are (M,) for ``M`` slots. Positions are ``(cw, s, d)``: arc length along the
@@ -99,10 +121,7 @@ class Movers:
     def allocate(capacity: int) -> Movers:
         ints = {"uid", "cw", "lane", "lane_from", "commit", "next_ap", "box_ap"}
         bools = {"active", "cyclist", "lc_on", "runner"}
-        kwargs = {}
-        for f in fields(Movers):
-            dtype = np.int64 if f.name in ints else bool if f.name in bools else np.float64
-            kwargs[f.name] = _zeros(capacity, dtype)
+        kwargs = _zeroed_fields(Movers, capacity, ints, bools)
         kwargs["uid"][:] = -1
         kwargs["commit"][:] = -1
         kwargs["next_ap"][:] = -1
@@ -126,13 +145,9 @@ class Movers:
             kwargs[name][:] = 1.0  # harmless values for free slots (no 0/0 in the IDM)
         return Movers(**kwargs)
 
-    @property
-    def capacity(self) -> int:
-        return int(self.active.shape[0])
-
 
 @dataclass(frozen=True)
-class Peds:
+class Peds(_Pool):
     """Pedestrians (P,): sidewalk walkers in their sidewalk's carriageway frame, and hazard
     pedestrians running across a road (``crossing_road``)."""
 
@@ -166,18 +181,11 @@ class Peds:
     def allocate(capacity: int) -> Peds:
         ints = {"uid", "cw", "direction", "cross", "lane"}
         bools = {"active", "crossing_road"}
-        kwargs = {}
-        for f in fields(Peds):
-            dtype = np.int64 if f.name in ints else bool if f.name in bools else np.float64
-            kwargs[f.name] = _zeros(capacity, dtype)
+        kwargs = _zeroed_fields(Peds, capacity, ints, bools)
         kwargs["uid"][:] = -1
         kwargs["cross"][:] = -1
         kwargs["wrap_m"][:] = np.inf
         return Peds(**kwargs)
-
-    @property
-    def capacity(self) -> int:
-        return int(self.active.shape[0])
 
 
 @dataclass(frozen=True)

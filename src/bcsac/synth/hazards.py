@@ -241,14 +241,29 @@ def _red_light_runner(c: StepContext, hz: PlannedHazard) -> _Result:
         t_e = dist_e / max(mv.v_mps[_EGO], 3.0)
         if not 2.5 <= t_e <= 8.0 or c.plan.green_left(c.t_s)[inter, phase] < t_e + 2.0:
             continue
-        delta = _runner_delta(hz)
         cw_r = int(w.ap_cross_cw[ap, k])
-        out = _spawn_runner(c, cw_r, inter, lane, s_conf, t_e + delta)
+        ap_r = int(np.flatnonzero((w.ap_cw == cw_r) & (w.ap_inter == inter))[0])
+        conf = _Conflict(cw=cw_r, ap=ap_r, lane=lane, s_m=s_conf, t_s=t_e + _runner_delta(hz))
+        out = _spawn_runner(c, conf)
         if out is None:
-            out = _jump_queue(c, cw_r, inter, lane, s_conf, t_e + delta)
+            out = _jump_queue(c, conf)
         if out is not None:
             return out
     return None
+
+
+@dataclass(frozen=True)
+class _Conflict:
+    """Where a red-light runner in ``lane`` of carriageway ``cw`` should cross the ego's path."""
+
+    cw: int
+    ap: int
+    """The runner's approach to the ego's intersection."""
+    lane: int
+    s_m: float
+    """Arc length on ``cw`` of the conflict point."""
+    t_s: float
+    """How long from now the runner should take to get there."""
 
 
 def _runner_delta(hz: PlannedHazard) -> float:
@@ -257,17 +272,10 @@ def _runner_delta(hz: PlannedHazard) -> float:
     return sign * 3.0 * (1.0 - hz.severity)
 
 
-def _jump_queue(
-    c: StepContext,
-    cw: int,
-    inter: int,
-    lane: int,
-    s_conf: float,
-    t_r: float,
-) -> _Result:
+def _jump_queue(c: StepContext, conf: _Conflict) -> _Result:
     """The first car waiting at the red starts off about ``t_r`` before it would hit the ego."""
     w, mv = c.world, c.mv
-    ap_r = int(np.flatnonzero((w.ap_cw == cw) & (w.ap_inter == inter))[0])
+    cw, ap_r, lane, s_conf, t_r = conf.cw, conf.ap, conf.lane, conf.s_m, conf.t_s
     group = np.array([cw * (w.layout.n_lanes + 1) + lane])
     row, front = c.table.behind(group, np.array([w.ap_s_stop[ap_r] + 0.5]))
     k = int(c.table.owner[row[0]])
@@ -282,18 +290,11 @@ def _jump_queue(
     return int(mv.uid[k]), c.t_s, c.t_s
 
 
-def _spawn_runner(
-    c: StepContext,
-    cw: int,
-    inter: int,
-    lane: int,
-    s_conf: float,
-    t_r: float,
-) -> _Result:
+def _spawn_runner(c: StepContext, conf: _Conflict) -> _Result:
     w, mv = c.world, c.mv
+    cw, ap_r, lane, s_conf, t_r = conf.cw, conf.ap, conf.lane, conf.s_m, conf.t_s
     if t_r < 2.0 or w.curves.closed[cw]:
         return None
-    ap_r = int(np.flatnonzero((w.ap_cw == cw) & (w.ap_inter == inter))[0])
     params = sample_drivers("vehicle", 1, c.rng)
     half = 0.5 * float(params["length"][0])
     v_r = float(c.rng.uniform(11.0, 15.0))

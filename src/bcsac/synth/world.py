@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -347,9 +348,38 @@ _EMPTY_ROWS = dict(
 """Shapes of the approach / crossing tables when there are no intersections."""
 
 
+class _Town(NamedTuple):
+    """The road network that the approach and crossing tables are built from."""
+
+    lay: Layout
+    curves: CurveSet
+    cw_road: np.ndarray
+    """(C,) road of each carriageway."""
+    inter_xy: np.ndarray
+    """(I, 2) intersection centres."""
+    inter_roads: np.ndarray
+    """(I, 2) (major, minor) road of each intersection."""
+
+
+_INT_COLUMNS = ("cw", "inter", "phase", "ccw")
+"""Columns of the approach / crossing tables that hold indices."""
+
+
+def _add_row(rows: dict[str, list], **values: object) -> None:
+    """Append one row (a value for every column) to the column lists ``rows``."""
+    if values.keys() != rows.keys():
+        raise ValueError(f"row has columns {sorted(values)}, table has {sorted(rows)}")
+    for key, value in values.items():
+        rows[key].append(value)
+
+
 def _stack_rows(rows: dict[str, list]) -> dict[str, np.ndarray]:
-    """Row lists to arrays (empty arrays of the right shapes when there are no rows)."""
-    return {k: np.asarray(v) if v else np.zeros(_EMPTY_ROWS.get(k, (0,))) for k, v in rows.items()}
+    """Row lists to arrays (empty arrays of the right shapes when there are no rows); index
+    columns as int64."""
+    out = {k: np.asarray(v) if v else np.zeros(_EMPTY_ROWS.get(k, (0,))) for k, v in rows.items()}
+    for key in _INT_COLUMNS:
+        out[key] = out[key].astype(np.int64)
+    return out
 
 
 def _approach_row(curves: CurveSet, cw: int, xy: np.ndarray, crossing: np.ndarray) -> tuple:
@@ -360,29 +390,16 @@ def _approach_row(curves: CurveSet, cw: int, xy: np.ndarray, crossing: np.ndarra
     return s_x, cs0, maps
 
 
-def _approaches(
-    lay: Layout,
-    curves: CurveSet,
-    cw_road: np.ndarray,
-    inter_xy: np.ndarray,
-    inter_roads: np.ndarray,
-) -> dict[str, np.ndarray]:
+def _approaches(town: _Town) -> dict[str, np.ndarray]:
+    lay, curves, cw_road, inter_xy, inter_roads = town
     rows: dict[str, list] = {k: [] for k in _EMPTY_ROWS}
     for i, (xy, roads) in enumerate(zip(inter_xy, inter_roads, strict=True)):
         for phase, road in enumerate(roads):
             crossing = np.flatnonzero(cw_road == roads[1 - phase])
             for cw in np.flatnonzero(cw_road == road).tolist():
                 s_x, cs0, maps = _approach_row(curves, cw, xy, crossing)
-                for key, value in zip(
-                    ("cw", "inter", "phase", "s_x", "ccw", "cs0", "m"),
-                    (cw, i, phase, s_x, crossing, cs0, maps),
-                    strict=True,
-                ):
-                    rows[key].append(value)
-    out = _stack_rows(rows)
-    for key in ("cw", "inter", "phase", "ccw"):
-        out[key] = out[key].astype(np.int64)
-    return out
+                _add_row(rows, cw=cw, inter=i, phase=phase, s_x=s_x, ccw=crossing, cs0=cs0, m=maps)
+    return _stack_rows(rows)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -408,13 +425,8 @@ def _sidewalk_crossings(
     return out
 
 
-def _crossings(
-    lay: Layout,
-    curves: CurveSet,
-    cw_road: np.ndarray,
-    inter_xy: np.ndarray,
-    inter_roads: np.ndarray,
-) -> dict[str, np.ndarray]:
+def _crossings(town: _Town) -> dict[str, np.ndarray]:
+    lay, curves, cw_road, inter_xy, inter_roads = town
     keys = ("cw", "s_in", "s_out", "inter", "phase", "ccw", "cs0", "m", "s_mid")
     rows: dict[str, list] = {k: [] for k in keys}
     for cw, s_in, s_out, road in _sidewalk_crossings(lay, curves, cw_road, inter_xy):
@@ -425,14 +437,19 @@ def _crossings(
         _, cs0, _ = _approach_row(curves, int(crossed[0]), inter_xy[inter], crossed)
         maps = [_cross_map(curves, cw, s_mid, int(c), s) for c, s in zip(crossed, cs0, strict=True)]
         phase = int(np.flatnonzero(inter_roads[inter] == cw_road[cw])[0])
-        for key, value in zip(
-            keys, (cw, s_in, s_out, inter, phase, crossed, cs0, maps, s_mid), strict=True
-        ):
-            rows[key].append(value)
-    out = _stack_rows(rows)
-    for key in ("cw", "inter", "phase", "ccw"):
-        out[key] = out[key].astype(np.int64)
-    return out
+        _add_row(
+            rows,
+            cw=cw,
+            s_in=s_in,
+            s_out=s_out,
+            inter=inter,
+            phase=phase,
+            ccw=crossed,
+            cs0=cs0,
+            m=maps,
+            s_mid=s_mid,
+        )
+    return _stack_rows(rows)
 
 
 def _lane_profile(curves: CurveSet, cw: int, d_m: float) -> np.ndarray:
@@ -496,14 +513,9 @@ def _pad(a: np.ndarray, value: float) -> np.ndarray:
     return np.append(a, value).astype(a.dtype if a.size else type(value))
 
 
-def _approach_fields(
-    lay: Layout,
-    curves: CurveSet,
-    cw_road: np.ndarray,
-    inter_xy: np.ndarray,
-    inter_roads: np.ndarray,
-) -> dict:
-    ap = _approaches(lay, curves, cw_road, inter_xy, inter_roads)
+def _approach_fields(town: _Town) -> dict:
+    lay, curves = town.lay, town.curves
+    ap = _approaches(town)
     stop_back = lay.half_width_m + lay.walk_w + 1.0
     s_stop = (ap["s_x"] - stop_back).astype(np.float64)
     stops, stop_order = SortedTable.build(ap["cw"], curves.wrap(ap["cw"], s_stop), curves.wrap_m)
@@ -526,14 +538,9 @@ def _approach_fields(
     )
 
 
-def _crossing_fields(
-    lay: Layout,
-    curves: CurveSet,
-    cw_road: np.ndarray,
-    inter_xy: np.ndarray,
-    inter_roads: np.ndarray,
-) -> dict:
-    cr = _crossings(lay, curves, cw_road, inter_xy, inter_roads)
+def _crossing_fields(town: _Town) -> dict:
+    curves = town.curves
+    cr = _crossings(town)
     crossings, cr_order = SortedTable.build(cr["cw"], cr["s_in"], curves.wrap_m)
     cr_next, cr_next_m = _chain_order(crossings, cr_order)
     cr_prev, cr_prev_m = _reverse_order(cr_next, cr_next_m)
@@ -561,6 +568,7 @@ def _build_world(lay: Layout) -> World:
     curves, cw_road, opposite = _carriageways(lay)
     inter_xy, inter_roads = _intersections(lay)
     profile, profile_offset = _profiles(lay, curves)
+    town = _Town(lay, curves, cw_road, inter_xy, inter_roads)
     return World(
         layout=lay,
         curves=curves,
@@ -573,6 +581,6 @@ def _build_world(lay: Layout) -> World:
         lane_d_table=lay.lane_d(np.arange(lay.n_lanes + 1)).astype(np.float64),
         walk_group_wrap_m=np.repeat(curves.wrap_m, lay.n_walk_lanes),
         kind_group_wrap_m=np.tile(np.append(np.repeat(curves.wrap_m, lay.n_lanes + 1), np.inf), 3),
-        **_approach_fields(lay, curves, cw_road, inter_xy, inter_roads),
-        **_crossing_fields(lay, curves, cw_road, inter_xy, inter_roads),
+        **_approach_fields(town),
+        **_crossing_fields(town),
     )
