@@ -92,3 +92,10 @@ def test_validate_catches_a_corrupted_file(logs_dir: Path, tmp_path: Path) -> No
     part.write_bytes(part.read_bytes()[:-20] + b"\x00" * 20)
     result = runner.invoke(app, ["validate", str(ds)])
     assert result.exit_code == 1 and "checksum" in result.output
+
+
+def test_help_teaches_config_fields() -> None:
+    for cmd, field in (("ingest", "max_agents"), ("synth", "hazard_rate_per_min")):
+        result = runner.invoke(app, [cmd, "--help"], terminal_width=200)
+        assert result.exit_code == 0
+        assert field in result.output and "Example" in result.output

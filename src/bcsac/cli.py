@@ -31,13 +31,38 @@ out_console = Console()
 
 ConfigOpt = Annotated[
     Path | None,
-    typer.Option("--config", help="TOML file; its [ingest] / [synth] table sets fields."),
+    typer.Option(
+        "--config", help="TOML file; its \\[ingest] or \\[synth] table sets config fields."
+    ),
 ]
 SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="Override one config field, e.g. --set max_agents=32 (repeatable)."),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
+
+
+def _fields_epilog(cls: type) -> str:
+    """The config fields of ``cls`` with their defaults and docs, for a command's --help."""
+    import dataclasses
+
+    docs = config.field_docs(cls)
+    lines = ["Config fields (--set NAME=VALUE, or the TOML table):\n\n"]
+    for f in dataclasses.fields(cls):
+        lines.append(f"{f.name} = {f.default!r}: {docs.get(f.name, '')}\n\n")
+    return "".join(lines)
+
+
+def _ingest_config_cls() -> type:
+    from bcsac.ingest.config import IngestConfig
+
+    return IngestConfig
+
+
+def _synth_config_cls() -> type:
+    from bcsac.synth.config import SynthConfig
+
+    return SynthConfig
 
 
 @app.callback()
@@ -71,7 +96,7 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
-@app.command()
+@app.command(epilog=_fields_epilog(_synth_config_cls()))
 def synth(
     out: Annotated[Path, typer.Argument(help="Folder to write the logs into (created).")],
     logs: Annotated[int, typer.Option("--logs", help="Number of logs.")] = 8,
@@ -105,7 +130,7 @@ def synth(
     console.print(f"wrote {len(files)} file(s) for {cfg.num_logs} log(s) under {out}")
 
 
-@app.command()
+@app.command(epilog=_fields_epilog(_ingest_config_cls()))
 def ingest(
     logs: Annotated[
         Path, typer.Argument(help="A log file or a folder tree of logs (any mix of formats).")
