@@ -9,6 +9,7 @@ from bcsac.ingest.mapclip import clip_map
 from bcsac.ingest.resample import grid_offsets_ns, resample_tracks
 from bcsac.ingest.segment import cut_windows
 from bcsac.ingest.tables import segment_log
+from bcsac.schema import RawMap
 from tests.logs import make_log
 
 
@@ -117,3 +118,33 @@ def test_route_extends_past_the_ego_path_along_successors() -> None:
     ego_end = 100.0
     assert route_x[150] == np.float64(route_x[150])
     assert ego_end + 55.0 < route_x[-1] <= ego_end + 61.0
+
+
+def _raw_map(*polylines: list[list[float]]) -> RawMap:
+    pts = [np.asarray(p, dtype=float) for p in polylines]
+    n = len(pts)
+    return RawMap(
+        feature_id=np.arange(n) + 1,
+        feature_type=np.full(n, 2, np.int8),
+        offsets=np.concatenate([[0], np.cumsum([len(p) for p in pts])]),
+        points_xy=np.concatenate(pts),
+        successor_offsets=np.zeros(n + 1, np.int64),
+        successor_ids=np.zeros(0, np.int64),
+    )
+
+
+def test_long_edges_passing_the_path_are_kept() -> None:
+    path = np.stack([np.linspace(0, 100, 151), np.zeros(151)], axis=1)[None]
+    raw = _raw_map([[-300, 5], [400, 5]], [[50, -120], [50, 120]], [[50, 1]])
+    lines = clip_map(raw, path, 100.0)
+    # both two-vertex lines cross the disc though no vertex is inside it; a lone vertex is dropped
+    assert lines.feature.tolist() == [0, 1]
+    assert np.diff(lines.offsets).tolist() == [2, 2]
+
+
+def test_reentering_polyline_with_few_outside_vertices_is_split() -> None:
+    path = np.stack([np.linspace(0, 100, 151), np.zeros(151)], axis=1)[None]
+    raw = _raw_map([[0, 10], [50, 10], [50, 400], [60, 400], [60, 10], [100, 10]])
+    lines = clip_map(raw, path, 100.0)
+    assert lines.offsets.tolist() == [0, 3, 6]
+    np.testing.assert_array_equal(lines.points_xy[:3], [[0, 10], [50, 10], [50, 400]])

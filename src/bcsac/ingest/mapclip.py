@@ -98,11 +98,33 @@ def _near_path_pairs(
     return np.concatenate([s_in, s_cut[keep]]), np.concatenate([p_in, p_cut[keep]])
 
 
+LONG_EDGE_M = 10.0
+"""Edges at least this long are tested along their length, not only at their two vertices."""
+
+
+def _long_edges_near(
+    points_xy: np.ndarray, edge: np.ndarray, paths_xy: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(segment, edge) pairs where edge ``e`` = (p[e], p[e+1]) passes within ``radius_m`` of a path
+    vertex; ``edge`` (E,) lists the candidate edges. Point-to-segment distances, vectorised."""
+    a, b = points_xy[edge], points_xy[edge + 1]
+    half = 0.5 * np.linalg.norm(b - a, axis=1)
+    seg, row = _bbox_candidates(0.5 * (a + b), paths_xy, radius_m + float(half.max(initial=0.0)))
+    ab = (b - a)[row][:, None, :]
+    ap = paths_xy[seg] - a[row][:, None, :]
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    gap = np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(axis=1)
+    ok = gap <= radius_m
+    return seg[ok], edge[row[ok]]
+
+
 def clip_map(raw: RawMap, paths_xy: np.ndarray, radius_m: float) -> Polylines:
     """Clip every map polyline to ``radius_m`` around each segment's ego path (S, T, 2).
 
-    A polyline that leaves and re-enters the disc is split; one vertex past each cut is kept so
-    that clipped polylines still reach the boundary.
+    An edge is kept when it comes within the radius (at a vertex, or along its length for edges
+    of at least ``LONG_EDGE_M``), with both its vertices, so clipped polylines reach one vertex
+    past the boundary. A polyline that leaves and re-enters the disc becomes several rows.
+    Polylines with a single vertex are dropped.
     """
     n_points = raw.points_xy.shape[0]
     if n_points == 0 or paths_xy.shape[0] == 0:
@@ -110,26 +132,30 @@ def clip_map(raw: RawMap, paths_xy: np.ndarray, radius_m: float) -> Polylines:
     feature_of_point = np.repeat(np.arange(raw.n_features), np.diff(raw.offsets))
     near = np.zeros((paths_xy.shape[0], n_points), dtype=bool)
     near[_near_path_pairs(raw.points_xy, raw.offsets, paths_xy, radius_m)] = True
-    # keep one neighbour on each side inside the same feature: a (S, P) mask, dilated by one
     same_next = feature_of_point[1:] == feature_of_point[:-1]
-    kept = near.copy()
-    kept[:, 1:] |= near[:, :-1] & same_next
-    kept[:, :-1] |= near[:, 1:] & same_next
+    edge_near = (near[:, :-1] | near[:, 1:]) & same_next  # (S, P-1)
+    length = np.linalg.norm(np.diff(raw.points_xy, axis=0), axis=1)
+    long_edge = np.flatnonzero(same_next & (length >= LONG_EDGE_M))
+    if long_edge.size:
+        edge_near[_long_edges_near(raw.points_xy, long_edge, paths_xy, radius_m)] = True
+    kept = np.zeros_like(near)
+    kept[:, :-1] |= edge_near
+    kept[:, 1:] |= edge_near
     seg, point = np.nonzero(kept)
-    feat = feature_of_point[point]
     brk = np.ones(point.shape[0], dtype=bool)
-    brk[1:] = (seg[1:] != seg[:-1]) | (point[1:] != point[:-1] + 1) | (feat[1:] != feat[:-1])
+    prev = np.maximum(point[:-1], 0)
+    joined = (seg[1:] == seg[:-1]) & (point[1:] == point[:-1] + 1)
+    brk[1:] = ~(joined & edge_near[seg[1:], np.minimum(prev, n_points - 2)])
     run = np.cumsum(brk) - 1
     run_len = np.bincount(run)
     keep_run = run_len >= 2
-    keep = keep_run[run]
     first = np.flatnonzero(brk)[keep_run]
     offsets = np.concatenate([[0], np.cumsum(run_len[keep_run])]).astype(np.int64)
     return Polylines(
         segment=seg[first],
-        feature=feat[first].astype(np.int64),
+        feature=feature_of_point[point[first]].astype(np.int64),
         offsets=offsets,
-        points_xy=raw.points_xy[point[keep]],
+        points_xy=raw.points_xy[point[keep_run[run]]],
     )
 
 
