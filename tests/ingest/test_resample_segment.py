@@ -148,3 +148,67 @@ def test_reentering_polyline_with_few_outside_vertices_is_split() -> None:
     lines = clip_map(raw, path, 100.0)
     assert lines.offsets.tolist() == [0, 3, 6]
     np.testing.assert_array_equal(lines.points_xy[:3], [[0, 10], [50, 10], [50, 400]])
+
+
+def test_grid_never_passes_the_ego_span() -> None:
+    assert grid_offsets_ns(9_999_999_999, 15.0).shape == (150,)
+    assert grid_offsets_ns(10_000_000_000, 15.0).shape == (151,)
+
+
+def test_log_a_nanosecond_short_of_10s_is_rejected_not_lost() -> None:
+    import dataclasses
+
+    import pytest
+
+    from bcsac.ingest.errors import RejectedInput
+    from bcsac.ingest.validate import validate_raw_log
+    from bcsac.schema import RawTracks
+
+    log = make_log(duration_s=10.0, n_agents=0)
+    t = log.tracks
+    time_ns = t.time_ns.copy()
+    time_ns[time_ns == time_ns.max()] -= 1
+    fields = {k: getattr(t, k) for k in t.__dataclass_fields__}
+    short = dataclasses.replace(log, tracks=RawTracks(**{**fields, "time_ns": time_ns}))
+    with pytest.raises(RejectedInput, match="s long"):
+        validate_raw_log(short, IngestConfig())
+    assert segment_log(log, IngestConfig()).num_segments == 1
+
+
+def test_route_has_no_repeated_vertex_at_lane_junctions() -> None:
+    import dataclasses
+
+    log = make_log(n_agents=0, duration_s=12.0)
+    a = np.stack([np.linspace(-50.0, 150.0, 101), np.zeros(101)], axis=1)
+    b = np.stack([np.linspace(150.0, 400.0, 126), np.zeros(126)], axis=1)  # starts on a's end
+    lanes = RawMap(
+        feature_id=np.array([7, 8]),
+        feature_type=np.array([1, 1], np.int8),
+        offsets=np.array([0, 101, 227]),
+        points_xy=np.concatenate([a, b]),
+        successor_offsets=np.array([0, 1, 1]),
+        successor_ids=np.array([8]),
+    )
+    segs = segment_log(dataclasses.replace(log, map=lanes), IngestConfig(route_extension_m=100.0))
+    x = np.array(segs.tables["segments"]["route_x_m"][0].as_py())
+    y = np.array(segs.tables["segments"]["route_y_m"][0].as_py())
+    steps = np.hypot(np.diff(x[150:]), np.diff(y[150:]))
+    assert x[-1] > 190.0 and (steps > 0).all()
+
+
+def test_lights_without_observations_do_not_crash() -> None:
+    from bcsac.ingest.mapclip import segment_lights
+    from bcsac.schema import RawLights
+
+    empty = RawLights.empty()
+    lights = RawLights(
+        light_id=np.array([5]),
+        light_xy=np.array([[10.0, 0.0]]),
+        lane_id=np.array([-1]),
+        light_index=empty.light_index,
+        time_ns=empty.time_ns,
+        state=empty.state,
+    )
+    paths = np.zeros((2, 151, 2))
+    seg, light, state = segment_lights(lights, paths, np.zeros((2, 151), np.int64), 100.0, 0.5)
+    assert seg.size == 0 and state.shape == (0, 151)

@@ -177,11 +177,13 @@ def segment_lights(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Light states per segment step, held from the latest observation at most ``max_age_s`` old.
 
+    Signal heads without any observation are left out (nothing is known of them).
+
     paths_xy (S, T, 2), step_time_ns (S, T) -> (segment (R,), light (R,), state (R, T) int8).
     """
     n_seg, n_t = step_time_ns.shape
     n_lights = raw.light_id.shape[0]
-    if n_lights == 0 or n_seg == 0:
+    if n_lights == 0 or n_seg == 0 or raw.time_ns.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, n_t), np.int8)
     d = np.linalg.norm(paths_xy[:, :, None, :] - raw.light_xy[None, None, :, :], axis=-1)
     seg, light = np.nonzero(d.min(axis=1) <= radius_m)
@@ -298,5 +300,7 @@ def _extend_along_lanes(
         chunks.append(pts)
         total += float(arc_length(pts)[-1])
     ext = np.concatenate(chunks)
+    if ext.shape[0] > 1:  # successors usually start on their predecessor's last vertex
+        ext = ext[np.concatenate([[True], np.any(np.diff(ext, axis=0) != 0, axis=1)])]
     s = arc_length(np.concatenate([[end_xy], ext]))[1:]
     return ext[s <= extension_m]

@@ -49,10 +49,11 @@ class Resampled:
 
 
 def grid_offsets_ns(span_ns: int, rate_hz: float) -> np.ndarray:
-    """(G,) int64 offsets ``round(k * 1e9 / rate_hz)`` of all grid steps within ``span_ns``."""
+    """(G,) int64 offsets ``round(k * 1e9 / rate_hz)`` of all grid steps that are <= ``span_ns``."""
     dt_ns = 1e9 / rate_hz
-    count = int(np.floor(span_ns / dt_ns + 1e-6)) + 1
-    return np.round(np.arange(count) * dt_ns).astype(np.int64)
+    count = int(span_ns // dt_ns) + 2
+    grid = np.round(np.arange(count) * dt_ns).astype(np.int64)
+    return grid[grid <= span_ns]
 
 
 def finite_difference_tangent(

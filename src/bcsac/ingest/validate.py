@@ -6,7 +6,7 @@ import numpy as np
 
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.errors import RejectedInput
-from bcsac.ingest.resample import sorted_by_track_time
+from bcsac.ingest.resample import grid_offsets_ns, sorted_by_track_time
 from bcsac.schema import RawLog
 
 
@@ -26,8 +26,9 @@ def validate_raw_log(log: RawLog, cfg: IngestConfig) -> None:
     _check_duplicates(log)
     ego = tracks.is_ego[tracks.track_index]
     ego_time = tracks.time_ns[ego]
-    span_s = (int(ego_time.max()) - int(ego_time.min())) / 1e9 if ego_time.size else 0.0
-    if span_s + 1e-9 < cfg.duration_s:
+    span_ns = int(ego_time.max()) - int(ego_time.min()) if ego_time.size else 0
+    span_s = span_ns / 1e9
+    if grid_offsets_ns(span_ns, cfg.rate_hz).shape[0] < cfg.num_steps:
         raise RejectedInput(
             f"log is {span_s:.2f} s long; a segment needs {cfg.duration_s:.2f} s of ego states"
         )
