@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,14 +11,14 @@ import polars as pl
 import pyarrow.parquet as pq
 import pytest
 
-from bcsac.datasets import read_manifest
+from bcsac.datasets import load_segments, read_manifest
 from bcsac.datasets.inspect import validate_dataset
 from bcsac.ingest import pipeline
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.formats import write_mcap, write_parquet
 from bcsac.ingest.pipeline import ingest
 from bcsac.schema import RawLog, RawTracks
-from tests.logs import make_log
+from tests.logs import make_log, write_mcap_logs
 
 
 def _with_tracks(log: RawLog, **changes: np.ndarray) -> RawLog:
@@ -165,3 +166,37 @@ def test_dataset_inside_the_log_folder_is_not_read_back(tmp_path: Path) -> None:
     assert first.manifest["rejects"] == []
     again = ingest(tmp_path / "in", tmp_path / "in" / "ds")
     assert again.up_to_date
+
+
+def test_resume_after_an_input_is_removed_leaves_no_stray_parts(tmp_path: Path) -> None:
+    src = write_mcap_logs(tmp_path / "in", 3, 21.0)
+    cfg = IngestConfig(shard_target_bytes=1)
+
+    def stop_at_end(done: int, total: int) -> None:
+        if total and done == total:
+            raise KeyboardInterrupt("killed before publishing")
+
+    with pytest.raises(KeyboardInterrupt):
+        ingest(src, tmp_path / "ds", cfg, on_progress=stop_at_end)
+    (src / "L2.mcap").unlink()
+    report = ingest(src, tmp_path / "ds", cfg)
+    hive = pl.scan_parquet(
+        tmp_path / "ds" / "segments" / "**" / "*.parquet", hive_partitioning=True
+    )
+    assert set(hive.collect()["log_id"]) == {"L0", "L1"}
+    assert sum(s["segments"] for s in report.manifest["splits"].values()) == 4
+    assert validate_dataset(tmp_path / "ds") == []
+
+
+def test_the_same_log_twice_is_kept_once(tmp_path: Path) -> None:
+    src = write_mcap_logs(tmp_path / "in", 1, 25.0)
+    (src / "copy").mkdir()
+    shutil.copy(src / "L0.mcap", src / "copy" / "L0.mcap")
+    shutil.copy(src / "L0.mcap", src / "L0_again.mcap")
+    for cfg in (IngestConfig(), IngestConfig(shard_target_bytes=1)):  # one shard, and one per file
+        report = ingest(src, tmp_path / f"ds{cfg.shard_target_bytes}", cfg)
+        reasons = [r["reason"] for r in report.manifest["rejects"]]
+        assert len(reasons) == 2 and all("duplicate log_id 'L0'" in r for r in reasons)
+        seg = load_segments(tmp_path / f"ds{cfg.shard_target_bytes}", "train")
+        assert seg.segment_id.tolist() == sorted(set(seg.segment_id.tolist()))
+        assert seg.num_segments == 2 and seg.valid[:, 0].all()

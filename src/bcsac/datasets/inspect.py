@@ -58,7 +58,13 @@ def dataset_info(ds: Path | str) -> dict[str, Any]:
 
 
 def _check_files(ds: Path, manifest: dict[str, Any]) -> list[str]:
-    problems = []
+    listed = {f["path"] for entry in manifest["tables"].values() for f in entry["files"]}
+    problems = [
+        f"{p.relative_to(ds).as_posix()}: a Parquet file the manifest does not list"
+        for name in manifest["tables"]
+        for p in sorted((ds / name).rglob("*.parquet"))
+        if p.relative_to(ds).as_posix() not in listed
+    ]
     for name, entry in manifest["tables"].items():
         expected = DATASET_TABLES.get(name)
         for f in entry["files"]:

@@ -32,37 +32,39 @@ def part_dir(root: Path, table: str, split: str) -> Path:
     return root / table / f"split={split}"
 
 
+def write_part_file(table: pa.Table, path: Path) -> dict[str, Any]:
+    """Write one zstd Parquet part file; returns its record (path, rows, bytes, sha256)."""
+    pq.write_table(
+        table,
+        path,
+        compression="zstd",
+        compression_level=1,
+        row_group_size=max(table.num_rows, 1),
+        write_statistics=["segment_id"] if "segment_id" in table.column_names else False,
+        use_dictionary=[f.name for f in table.schema if pa.types.is_string(f.type)],
+    )
+    return {
+        "path": str(path),
+        "rows": table.num_rows,
+        "bytes": path.stat().st_size,
+        "sha256": sha256_file(path),
+    }
+
+
 def write_parts(
     table: pa.Table, directory: Path, prefix: str, max_rows_per_file: int
 ) -> list[dict[str, Any]]:
     """Write ``table`` as zstd Parquet files ``<prefix>-NNN.parquet`` of ``max_rows_per_file`` rows.
 
-    Returns one record per file: path (relative to ``directory``'s dataset root is set by the
-    caller), rows, bytes, sha256. Writes nothing for an empty table.
+    Returns one record per file (see :func:`write_part_file`). Writes nothing for an empty table.
     """
     directory.mkdir(parents=True, exist_ok=True)
-    records = []
-    for k, start in enumerate(range(0, table.num_rows, max_rows_per_file)):
-        path = directory / f"{prefix}-{k:03d}.parquet"
-        chunk = table.slice(start, max_rows_per_file)
-        pq.write_table(
-            chunk,
-            path,
-            compression="zstd",
-            compression_level=1,
-            row_group_size=max_rows_per_file,
-            write_statistics=["segment_id"] if "segment_id" in table.column_names else False,
-            use_dictionary=[f.name for f in table.schema if pa.types.is_string(f.type)],
+    return [
+        write_part_file(
+            table.slice(start, max_rows_per_file), directory / f"{prefix}-{k:03d}.parquet"
         )
-        records.append(
-            {
-                "path": str(path),
-                "rows": chunk.num_rows,
-                "bytes": path.stat().st_size,
-                "sha256": sha256_file(path),
-            }
-        )
-    return records
+        for k, start in enumerate(range(0, table.num_rows, max_rows_per_file))
+    ]
 
 
 def write_json_atomic(path: Path, data: Any) -> None:

@@ -11,6 +11,7 @@ on the same inputs and config finds the published dataset up to date and does no
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -23,6 +24,8 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 import bcsac
 from bcsac.config import config_hash, to_dict
@@ -36,6 +39,7 @@ from bcsac.datasets.io import (
     schema_version,
     sha256_file,
     write_json_atomic,
+    write_part_file,
     write_parts,
 )
 from bcsac.ingest.config import IngestConfig
@@ -73,6 +77,8 @@ class ShardResult:
     sources: list[dict[str, Any]]
     segments: dict[str, int]
     logs: int
+    log_ids: dict[str, str] = field(default_factory=dict)
+    """log_id -> input path of every log that produced segments."""
     resumed: bool = False
 
 
@@ -121,9 +127,13 @@ def _rel(path: str | Path, root: Path) -> str:
 
 
 def _segment_unit(
-    unit: InputUnit, root: Path, cfg: IngestConfig
+    unit: InputUnit, root: Path, cfg: IngestConfig, seen: dict[str, str]
 ) -> tuple[list[tuple[str, dict[str, pa.Table]]], list[dict[str, str]], int]:
-    """Read, validate and segment one unit -> ([(split, tables)], rejects, logs read)."""
+    """Read, validate and segment one unit -> ([(split, tables)], rejects, logs read).
+
+    ``seen`` maps the log ids already segmented in this shard to their input; a log id seen
+    before is rejected (and added to ``seen`` when segmented).
+    """
     rel = _rel(unit.paths[0], root)
     try:
         raws = read_unit(unit)
@@ -135,6 +145,10 @@ def _segment_unit(
     out, rejects = [], []
     for raw in raws:
         where = f"{rel}#{raw.log_id}" if len(raws) > 1 else rel
+        if raw.log_id in seen:
+            reason = f"duplicate log_id {raw.log_id!r}: also in {seen[raw.log_id]}"
+            rejects.append({"path": where, "reason": reason})
+            continue
         try:
             validate_raw_log(raw, cfg)
             segs = segment_log(raw, cfg)
@@ -151,6 +165,7 @@ def _segment_unit(
             reason = f"no {cfg.duration_s:.0f} s window with the ego valid at every step"
             rejects.append({"path": where, "reason": reason})
             continue
+        seen[raw.log_id] = where
         out.append((segs.split, segs.tables))
     return out, rejects, len(raws)
 
@@ -175,8 +190,9 @@ def process_shard(
     }
     rejects: list[dict[str, str]] = []
     n_logs = 0
+    seen: dict[str, str] = {}
     for unit in shard.units:
-        parts, unit_rejects, n = _segment_unit(unit, root, cfg)
+        parts, unit_rejects, n = _segment_unit(unit, root, cfg, seen)
         rejects += unit_rejects
         n_logs += n
         for split, tables in parts:
@@ -193,9 +209,8 @@ def process_shard(
         for u in shard.units
         for p in u.paths
     ]
-    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs)
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(marker, {k: v for k, v in result.__dict__.items() if k != "resumed"})
+    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs, seen)
+    _write_marker(staging, result)
     return result
 
 
@@ -261,6 +276,8 @@ def ingest(
         on_progress(0, total)
     job = partial(process_shard, root=root, staging=staging, cfg=cfg, cfg_hash=cfg_hash)
     results = map_shards(job, shards, workers=workers, engine=engine, on_done=_done)
+    results = _drop_repeated_logs(staging, results)
+    _remove_unlisted_parts(staging, results)
     manifest = build_manifest(cfg, cfg_hash, results, [r.__dict__ for r in found_rejects])
     shutil.rmtree(staging / "_shards", ignore_errors=True)
     (staging / "_staging.json").unlink(missing_ok=True)
@@ -280,6 +297,56 @@ def _discover_outside(root: Path, out: Path) -> tuple[list[InputUnit], list[Reje
     units = [u for u in units if not mine(Path(u.paths[0]).resolve())]
     rejects = [r for r in rejects if not mine((root / r.path).resolve())]
     return units, rejects
+
+
+def _drop_repeated_logs(staging: Path, results: list[ShardResult]) -> list[ShardResult]:
+    """Keep each log_id once (its first shard): rewrite later shards' parts without it."""
+    first: dict[str, str] = {}
+    out = []
+    for r in results:
+        repeated = {lid: where for lid, where in r.log_ids.items() if lid in first}
+        for lid, where in r.log_ids.items():
+            first.setdefault(lid, where)
+        if not repeated:
+            out.append(r)
+            continue
+        prefixes = tuple(f"{lid}_" for lid in repeated)
+        files, counts = [], dict(r.segments)
+        for f in r.files:
+            path = staging / f["path"]
+            table = pq.read_table(path)
+            ids = table["segment_id"].to_pylist()
+            keep = pa.array([not i.startswith(prefixes) for i in ids])
+            if f["table"] == "segments":
+                counts[f["split"]] -= len(ids) - int(pc.sum(keep).as_py() or 0)
+            path.unlink()
+            if pc.any(keep).as_py():
+                rec = write_part_file(table.filter(keep), path)
+                files.append({**f, **rec, "path": f["path"]})
+        rejects = r.rejects + [
+            {"path": where, "reason": f"duplicate log_id {lid!r}: also in {first[lid]}"}
+            for lid, where in repeated.items()
+        ]
+        logs = {k: v for k, v in r.log_ids.items() if k not in repeated}
+        new = dataclasses.replace(r, files=files, segments=counts, rejects=rejects, log_ids=logs)
+        _write_marker(staging, new)  # the rewritten parts stay valid if this run is killed now
+        out.append(new)
+    return out
+
+
+def _write_marker(staging: Path, result: ShardResult) -> None:
+    marker = staging / "_shards" / f"{result.index:05d}.json"
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(marker, {k: v for k, v in result.__dict__.items() if k != "resumed"})
+
+
+def _remove_unlisted_parts(staging: Path, results: list[ShardResult]) -> None:
+    """Delete part files in staging that no shard of this run wrote (left by an earlier plan)."""
+    listed = {f["path"] for r in results for f in r.files}
+    for table in DATASET_TABLES:
+        for path in (staging / table).rglob("*.parquet"):
+            if path.relative_to(staging).as_posix() not in listed:
+                path.unlink()
 
 
 def _prepare_staging(out: Path, root: Path, cfg_hash: str) -> Path:
