@@ -93,3 +93,13 @@ def test_load_segments_shapes_and_masks(ds: Path) -> None:
         "segment_id"
     )
     np.testing.assert_array_equal(seg.x_m[0, 0], np.asarray(first["x_m"][0].as_py()))
+
+
+def test_repeated_segment_ids_are_reported_and_refused(ds: Path) -> None:
+    train = next((ds / "segments" / "split=train").glob("*.parquet"))
+    twin = train.with_name("part-99999-000.parquet")
+    shutil.copy(train, twin)
+    _register(ds, "segments", "train", twin)
+    assert any("repeat" in p for p in validate_dataset(ds))
+    with pytest.raises(ValueError, match="repeats segment ids"):
+        load_segments(ds, "train")

@@ -209,6 +209,8 @@ def load_segments(ds: Path | str, split: str = "train") -> SegmentArrays:
     cfg = manifest["stages"]["ingest"]["config"]
     seg = read_table(ds, "segments", split).sort_by("segment_id")
     seg_id = seg["segment_id"].to_numpy(zero_copy_only=False).astype(str)
+    if seg_id.size > 1 and (seg_id[1:] == seg_id[:-1]).any():
+        raise ValueError(f"{ds} split {split!r} repeats segment ids; run bcsac validate {ds}")
     n_t = int(cfg["num_steps"])
     agents = _agents(ds, split, seg_id, int(cfg["max_agents"]) + 1, n_t)
     counts = _list_lengths(seg["route_x_m"])

@@ -129,8 +129,15 @@ def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
         if _nan_where_valid(pq.read_table(path, columns=["x_m", "y_m"]), ["x_m", "y_m"], None):
             problems.append(f"{path.name}: NaN/inf in map polylines")
     owner: dict[tuple[str, str], str] = {}
+    ids: set[str] = set()
     for split, path in _files(ds, manifest, "segments"):
-        seg = pq.read_table(path, columns=["vehicle_id", "day", "route_x_m", "route_y_m"])
+        cols = ["segment_id", "vehicle_id", "day", "route_x_m", "route_y_m"]
+        seg = pq.read_table(path, columns=cols)
+        seg_ids = seg["segment_id"].to_pylist()
+        fresh = set(seg_ids)
+        if len(fresh) != len(seg_ids) or fresh & ids:
+            problems.append(f"{path.name}: segment_id values repeat")
+        ids.update(seg_ids)
         if _nan_where_valid(seg, ["route_x_m", "route_y_m"], None):
             problems.append(f"{path.name}: NaN/inf in routes")
         for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist(), strict=True)):
