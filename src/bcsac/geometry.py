@@ -44,9 +44,3 @@ def arc_length(xy: np.ndarray) -> np.ndarray:
     seg = np.linalg.norm(np.diff(xy, axis=-2), axis=-1)
     zeros = np.zeros(seg.shape[:-1] + (1,), dtype=seg.dtype)
     return np.concatenate([zeros, np.cumsum(seg, axis=-1)], axis=-1)
-
-
-def signed_area(xy: np.ndarray) -> float:
-    """(P, 2) polygon vertices -> signed area (positive for counter-clockwise), m^2."""
-    x, y = xy[:, 0], xy[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

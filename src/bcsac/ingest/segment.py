@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bcsac.geometry import group_starts
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.resample import Resampled
 
@@ -123,8 +122,3 @@ def select_agents(
     valid[at] = True
     valid[:, 0, :] = True
     return SegmentAgents(track=track, values=values, valid=valid)
-
-
-def run_ids(keys: np.ndarray) -> np.ndarray:
-    """(N,) sorted keys -> (N,) index of the run of equal keys each belongs to."""
-    return np.cumsum(group_starts(keys)) - 1

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bcsac.geometry import unwrap_grouped, wrap_angle
 from bcsac.schema import AgentType, RawTracks
 from bcsac.synth.sim import Recording
 from bcsac.synth.world import World
@@ -199,18 +200,8 @@ def _samples(g: Group, cell_run: np.ndarray, t_s: np.ndarray) -> list[np.ndarray
     x, vx = _hermite(g.x[j0, col], g.vx[j0, col], g.x[j1, col], g.vx[j1, col], uu, g.dt_s)
     y, vy = _hermite(g.y[j0, col], g.vy[j0, col], g.y[j1, col], g.vy[j1, col], uu, g.dt_s)
     h0 = g.heading[j0, col]
-    dh = np.mod(g.heading[j1, col] - h0 + np.pi, 2 * np.pi) - np.pi
+    dh = wrap_angle(g.heading[j1, col] - h0)
     return [run0[k, col], k, x, y, h0 + uu * dh, vx, vy]
-
-
-def _unwrap_by_track(track: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Unwrap headings along each track (observations sorted by track, then time)."""
-    new = np.r_[True, track[1:] != track[:-1]]
-    step = np.mod(np.diff(heading) + np.pi, 2 * np.pi) - np.pi
-    step[new[1:]] = 0.0
-    start = np.maximum.accumulate(np.where(new, np.arange(len(track)), 0))
-    cum = np.concatenate([[0.0], np.cumsum(step)])
-    return heading[start] + cum - cum[start]
 
 
 def _track_names(kinds: np.ndarray, uid: np.ndarray, number: np.ndarray) -> np.ndarray:
@@ -266,7 +257,7 @@ def render_tracks(
     keep = np.flatnonzero(track >= 0)
     keep = keep[np.lexsort((k[keep], track[keep]))]
     track, k, x, y, h, vx, vy = (a[keep] for a in (track, k, x, y, h, vx, vy))
-    h = _unwrap_by_track(track, h)
+    h = unwrap_grouped(h, track)
     n, g = len(track), noise.rng
     x, y = x + g.normal(0, noise.position_m, n), y + g.normal(0, noise.position_m, n)
     h = h + g.normal(0, noise.heading_rad, n)
