@@ -2,7 +2,7 @@
 step puts the four corners closest to the logged corners at the next step.
 
 All B x T small problems are solved at once by projected Gauss-Newton on the 2 x 2 normal
-equations (closed-form inverse), with no loop over steps or tracks.
+equations (closed-form inverse, bound-held variables fixed), with no loop over steps or tracks.
 """
 
 from __future__ import annotations
@@ -47,12 +47,17 @@ def solve_per_step(
     diag = np.hypot(tracks.length_m, tracks.width_m)[:, None]
     target = tracks.poses()[:, 1:]
     u = closed_form_inverse(states, wheelbase[:, 0], dt_s, params)
+    lo, hi = params.lower(), params.upper()
     for _ in range(iterations):
         res, jac = one_step_residual(
             states[:, :-1], u, target, wheelbase, diag, dt_s, params.rear_fraction
         )
-        h = np.einsum("...ri,...rj->...ij", jac, jac)
         grad = np.einsum("...ri,...r->...i", jac, res)
+        # Projected Newton: a variable on a bound that the gradient pushes outward stays fixed.
+        held = ((u <= lo) & (grad > 0)) | ((u >= hi) & (grad < 0))
+        jac = jac * ~held[..., None, :]
+        grad = np.where(held, 0.0, grad)
+        h = np.einsum("...ri,...rj->...ij", jac, jac)
         ridge = 1e-9 * (h[..., 0, 0] + h[..., 1, 1]) + 1e-12
         a, b, c = h[..., 0, 0] + ridge, h[..., 0, 1], h[..., 1, 1] + ridge
         det = a * c - b * b
