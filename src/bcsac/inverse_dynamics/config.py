@@ -52,10 +52,10 @@ class InverseDynamicsConfig:
     """Penalty scale on an action beyond its bound, before the final clip."""
     max_iterations: int = 20
     """Levenberg-Marquardt iterations at most."""
-    tolerance: float = 1e-7
+    tolerance: float = 1e-4
     """A track has converged when an accepted step lowers its cost by less than this share."""
-    batch_agents: int = 512
-    """Tracks solved together in one banded system (bounds memory)."""
+    batch_agents: int = 64
+    """Tracks solved together in one banded system; 16-128 keeps the arrays in cache (fastest)."""
     min_valid_steps: int = 10
     """Tracks with fewer valid steps are not fitted."""
     infeasible_drift_m: float = 1.0

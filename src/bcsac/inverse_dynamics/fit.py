@@ -48,7 +48,7 @@ def _bound_flags(actions: np.ndarray, cfg: InverseDynamicsConfig) -> np.ndarray:
 
 
 def fit_tracks(tracks: Tracks, cfg: InverseDynamicsConfig, dt_s: float) -> TrackFit:
-    """Fit ``cfg.mode`` actions to ``tracks``; ``cfg.batch_agents`` tracks per banded solve."""
+    """Fit ``cfg.mode`` actions to ``tracks`` (all at once; see :func:`fit_in_batches`)."""
     params = cfg.bicycle()
     wheelbase = params.wheelbase_m(tracks.length_m)
     logged = tracks.states()

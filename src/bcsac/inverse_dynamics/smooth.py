@@ -191,12 +191,32 @@ def solve_smooth(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fit B tracks: -> states (B, K, 4), clipped actions (B, T, 2), iterations used (B,).
 
+    Tracks are solved ``cfg.batch_agents`` at a time (one banded system per batch); results do not
+    depend on the batch size beyond round-off.
+    """
+    size = max(cfg.batch_agents, 1)
+    parts = [
+        _solve_batch(tracks.take(np.arange(lo, min(lo + size, tracks.num_tracks))), cfg, dt_s)
+        for lo in range(0, tracks.num_tracks, size)
+    ]
+    if not parts:
+        k = tracks.num_steps + 1
+        return np.zeros((0, k, 4)), np.zeros((0, k - 1, 2)), np.zeros(0, np.int64)
+    states, actions, iters = zip(*parts, strict=True)
+    return np.concatenate(states), np.concatenate(actions), np.concatenate(iters)
+
+
+def _solve_batch(
+    tracks: Tracks, cfg: InverseDynamicsConfig, dt_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`solve_smooth` for one batch.
+
     Levenberg-Marquardt with one damping factor per track; a track leaves the batch once an
     accepted step gains less than ``cfg.tolerance`` of its cost, so later iterations are cheaper.
     """
     full = make_problem(tracks, cfg, dt_s)
     z = warm_start(full)
-    damping = np.full(z.shape[0], 1e-6)
+    damping = np.full(z.shape[0], 1e-10)  # Marquardt factor; stiff dynamics rows need it tiny
     iters = np.zeros(z.shape[0], dtype=np.int64)
     todo = np.arange(z.shape[0])
     for _ in range(cfg.max_iterations):
@@ -214,6 +234,8 @@ def solve_smooth(
         gain = (cost - trial_cost) / np.maximum(cost, 1e-300)
         z[todo[better]] = trial[better]
         iters[todo] += 1
-        damping[todo] = np.where(better, np.maximum(damping[todo] * 0.1, 1e-9), damping[todo] * 10)
-        todo = todo[~((better & (gain < cfg.tolerance)) | (damping[todo] > 1e8))]
+        damping[todo] = np.where(
+            better, np.maximum(damping[todo] * 0.1, 1e-12), damping[todo] * 100
+        )
+        todo = todo[~((better & (gain < cfg.tolerance)) | (damping[todo] > 1e4))]
     return z[..., :4], full.params.clip(z[:, :-1, 4:]), iters
