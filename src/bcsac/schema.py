@@ -32,6 +32,8 @@ __all__ = [
     "AGENTS_SCHEMA",
     "MAP_SCHEMA",
     "LIGHTS_SCHEMA",
+    "ACTIONS_SCHEMA",
+    "INGEST_TABLES",
     "DATASET_TABLES",
     "DEFAULT_BOX_SIZE_M",
     "enum_names",
@@ -305,10 +307,45 @@ LIGHTS_SCHEMA = pa.schema(
 )
 """One row per (segment, signal head); ``state`` has ``num_steps`` entries."""
 
-DATASET_TABLES: dict[str, pa.Schema] = {
+ACTIONS_SCHEMA = pa.schema(
+    [
+        pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("agent_index", pa.int32(), nullable=False),
+        pa.field("track_id", pa.string(), nullable=False),
+        pa.field("is_ego", pa.bool_(), nullable=False),
+        pa.field("type", pa.string(), nullable=False),
+        pa.field("mode", pa.string(), nullable=False),
+        pa.field("wheelbase_m", pa.float32(), nullable=False),
+        pa.field("s0_x_m", pa.float64(), nullable=False),
+        pa.field("s0_y_m", pa.float64(), nullable=False),
+        pa.field("s0_heading_rad", pa.float32(), nullable=False),
+        pa.field("s0_speed_mps", pa.float32(), nullable=False),
+        pa.field("steer_rad", pa.list_(pa.float32()), nullable=False),
+        pa.field("accel_mps2", pa.list_(pa.float32()), nullable=False),
+        pa.field("corner_residual_m", pa.list_(pa.float32()), nullable=False),
+        pa.field("replay_error_m", pa.list_(pa.float32()), nullable=False),
+        pa.field("steer_at_bound", pa.list_(pa.bool_()), nullable=False),
+        pa.field("accel_at_bound", pa.list_(pa.bool_()), nullable=False),
+        pa.field("valid", pa.list_(pa.bool_()), nullable=False),
+        pa.field("infeasible", pa.bool_(), nullable=False),
+        pa.field("iterations", pa.int32(), nullable=False),
+    ],
+    metadata=_meta("actions", 1),
+)
+"""One row per fitted (segment, agent), written by ``bcsac infer-actions``.
+
+``T = num_steps - 1`` actions per row: ``steer_rad`` (front tire angle), ``accel_mps2``, their
+``*_at_bound`` flags, ``corner_residual_m`` and ``valid`` (the log holds both ends of the step) have
+``T`` entries; ``replay_error_m`` has ``T + 1`` (one per state). ``s0_*`` is the start state of the
+open-loop replay; ``mode`` is ``smooth`` or ``per-step``."""
+
+INGEST_TABLES: dict[str, pa.Schema] = {
     "segments": SEGMENTS_SCHEMA,
     "agents": AGENTS_SCHEMA,
     "map": MAP_SCHEMA,
     "traffic_lights": LIGHTS_SCHEMA,
 }
 """Tables that ``bcsac ingest`` writes, by folder name."""
+
+DATASET_TABLES: dict[str, pa.Schema] = {**INGEST_TABLES, "actions": ACTIONS_SCHEMA}
+"""Every table a dataset folder may hold, by folder name (ingest's and the later stages')."""

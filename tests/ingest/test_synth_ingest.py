@@ -9,14 +9,14 @@ import pyarrow as pa
 
 from bcsac.datasets import load_segments, read_table
 from bcsac.ingest.pipeline import ingest
-from bcsac.schema import DATASET_TABLES
+from bcsac.schema import INGEST_TABLES
 from bcsac.synth import SynthConfig
 from bcsac.synth.corpus import write_corpus
 
 
 def _tables(ds: Path) -> dict[str, pa.Table]:
     out = {}
-    for name in DATASET_TABLES:
+    for name in INGEST_TABLES:
         for split in ("train", "test"):
             t = read_table(ds, name, split)
             sort = [("segment_id", "ascending")] + (

@@ -91,7 +91,7 @@ def read_table(
     """One table of one split as an Arrow table (empty with the right schema when no files)."""
     files = split_files(Path(ds), table, split)
     if not files:
-        schema = DATASET_TABLES[table]
+        schema = DATASET_TABLES.get(table, pa.schema([]))
         if columns is not None:
             schema = pa.schema([schema.field(c) for c in columns], metadata=schema.metadata)
         return schema.empty_table()

@@ -119,6 +119,89 @@ def _check_agents_file(path: Path, n_t: int) -> list[str]:
     return problems
 
 
+def _check_segments(ds: Path, manifest: dict[str, Any]) -> tuple[list[str], dict[str, set[str]]]:
+    """Repeated ids, NaN routes, vehicle-days in both splits -> (problems, segment ids by split)."""
+    problems = []
+    owner: dict[tuple[str, str], str] = {}
+    by_split: dict[str, set[str]] = {}
+    for split, path in _files(ds, manifest, "segments"):
+        cols = ["segment_id", "vehicle_id", "day", "route_x_m", "route_y_m"]
+        seg = pq.read_table(path, columns=cols)
+        seg_ids = seg["segment_id"].to_pylist()
+        fresh = set(seg_ids)
+        if len(fresh) != len(seg_ids) or any(fresh & ids for ids in by_split.values()):
+            problems.append(f"{path.name}: segment_id values repeat")
+        by_split.setdefault(split, set()).update(seg_ids)
+        if _nan_where_valid(seg, ["route_x_m", "route_y_m"], None):
+            problems.append(f"{path.name}: NaN/inf in routes")
+        for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist(), strict=True)):
+            if owner.setdefault(vd, split) != split:
+                problems.append(f"vehicle-day {vd[0]} {vd[1]} is in both splits")
+    return problems, by_split
+
+
+ACTION_STEP_COLUMNS = (
+    "steer_rad",
+    "accel_mps2",
+    "corner_residual_m",
+    "steer_at_bound",
+    "accel_at_bound",
+    "valid",
+)
+BOUND_TOL = 1e-5
+"""Slack on the action bounds: the table stores float32 values of float64 fits."""
+
+
+def _check_actions_file(
+    path: Path, n_t: int, cfg: dict[str, Any], segment_ids: set[str]
+) -> list[str]:
+    """List lengths (T, or T + 1 for the replay), finite values where valid, actions within the
+    config's bounds, every segment_id present in the same split's segments."""
+    t = pq.read_table(path)
+    widths = {c: n_t - 1 for c in ACTION_STEP_COLUMNS} | {"replay_error_m": n_t}
+    problems = [
+        f"{path.name}: {col} rows without {width} entries"
+        for col, width in widths.items()
+        if (pc.list_value_length(t[col]).to_numpy() != width).any()
+    ]
+    if problems:
+        return problems
+    nan = _nan_where_valid(t, ["steer_rad", "accel_mps2", "corner_residual_m"], "valid")
+    nan += _nan_where_valid(t, ["replay_error_m"], None)
+    start = ["s0_x_m", "s0_y_m", "s0_heading_rad", "s0_speed_mps", "wheelbase_m"]
+    nan += sum(int((~np.isfinite(t[c].to_numpy().astype(np.float64))).sum()) for c in start)
+    if nan:
+        problems.append(f"{path.name}: {nan} NaN/inf action values at valid steps")
+    steer = pc.list_flatten(t["steer_rad"]).to_numpy().astype(np.float64)
+    accel = pc.list_flatten(t["accel_mps2"]).to_numpy().astype(np.float64)
+    if (np.abs(steer) > cfg["max_steer_rad"] + BOUND_TOL).any():
+        problems.append(f"{path.name}: steer beyond ±{cfg['max_steer_rad']} rad")
+    if (accel < cfg["min_accel_mps2"] - BOUND_TOL).any() or (
+        accel > cfg["max_accel_mps2"] + BOUND_TOL
+    ).any():
+        problems.append(f"{path.name}: accel outside the config's bounds")
+    missing = set(t["segment_id"].to_pylist()) - segment_ids
+    if missing:
+        problems.append(f"{path.name}: {len(missing)} segment_id(s) not in segments")
+    return problems
+
+
+def _check_actions(
+    ds: Path, manifest: dict[str, Any], segment_ids: dict[str, set[str]]
+) -> list[str]:
+    if "actions" not in manifest["tables"]:
+        return []
+    stage = manifest.get("stages", {}).get("infer_actions")
+    if stage is None:
+        return ["actions table without a stages.infer_actions entry in the manifest"]
+    n_t = int(manifest["stages"]["ingest"]["config"]["num_steps"])
+    return [
+        p
+        for split, path in _files(ds, manifest, "actions")
+        for p in _check_actions_file(path, n_t, stage["config"], segment_ids.get(split, set()))
+    ]
+
+
 def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
     """File by file, so memory stays bounded by the largest part file."""
     problems = []
@@ -128,26 +211,13 @@ def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
     for _, path in _files(ds, manifest, "map"):
         if _nan_where_valid(pq.read_table(path, columns=["x_m", "y_m"]), ["x_m", "y_m"], None):
             problems.append(f"{path.name}: NaN/inf in map polylines")
-    owner: dict[tuple[str, str], str] = {}
-    ids: set[str] = set()
-    for split, path in _files(ds, manifest, "segments"):
-        cols = ["segment_id", "vehicle_id", "day", "route_x_m", "route_y_m"]
-        seg = pq.read_table(path, columns=cols)
-        seg_ids = seg["segment_id"].to_pylist()
-        fresh = set(seg_ids)
-        if len(fresh) != len(seg_ids) or fresh & ids:
-            problems.append(f"{path.name}: segment_id values repeat")
-        ids.update(seg_ids)
-        if _nan_where_valid(seg, ["route_x_m", "route_y_m"], None):
-            problems.append(f"{path.name}: NaN/inf in routes")
-        for vd in set(zip(seg["vehicle_id"].to_pylist(), seg["day"].to_pylist(), strict=True)):
-            if owner.setdefault(vd, split) != split:
-                problems.append(f"vehicle-day {vd[0]} {vd[1]} is in both splits")
-    return problems
+    seg_problems, segment_ids = _check_segments(ds, manifest)
+    return problems + seg_problems + _check_actions(ds, manifest, segment_ids)
 
 
 def validate_dataset(ds: Path | str) -> list[str]:
-    """Every problem found (empty when sound): schemas, checksums, NaNs, split leakage."""
+    """Every problem found (empty when sound): schemas, checksums, NaNs, split leakage, and for
+    the actions table list lengths, bounds and segment ids."""
     ds = Path(ds)
     manifest = read_manifest(ds)
     problems = _check_files(ds, manifest)

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -83,17 +84,22 @@ def read_manifest(ds: Path) -> dict[str, Any]:
     return data
 
 
-def publish_dir(staging: Path, target: Path) -> None:
+def publish_dir(
+    staging: Path, target: Path, before_cleanup: Callable[[], None] | None = None
+) -> None:
     """Move a finished ``staging`` folder to ``target``, replacing any old one atomically enough.
 
-    The old folder (if any) is renamed aside first, the new one renamed in, then the old removed,
-    so ``target`` is always either the complete old or the complete new dataset.
+    The old folder (if any) is renamed aside first, the new one renamed in, then
+    ``before_cleanup()`` runs (a stage rewrites the manifest there), then the old is removed, so
+    ``target`` is always either the complete old or the complete new folder.
     """
     old = None
     if target.exists():
         old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
         os.replace(target, old)
     os.replace(staging, target)
+    if before_cleanup is not None:
+        before_cleanup()
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 

@@ -48,7 +48,7 @@ from bcsac.ingest.formats import InputUnit, discover, read_unit
 from bcsac.ingest.tables import segment_log
 from bcsac.ingest.validate import validate_raw_log
 from bcsac.runner import map_shards
-from bcsac.schema import DATASET_TABLES
+from bcsac.schema import INGEST_TABLES
 
 log = logging.getLogger(__name__)
 SPLITS = ("train", "test")
@@ -181,12 +181,12 @@ def process_shard(
         if data.get("key") == key:
             return ShardResult(**{**data, "resumed": True})
     prefix = f"part-{shard.index:05d}"
-    for table in DATASET_TABLES:
+    for table in INGEST_TABLES:
         for split in SPLITS:
             for stale in part_dir(staging, table, split).glob(f"{prefix}-*.parquet"):
                 stale.unlink()
     per_split: dict[str, dict[str, list[pa.Table]]] = {
-        s: {t: [] for t in DATASET_TABLES} for s in SPLITS
+        s: {t: [] for t in INGEST_TABLES} for s in SPLITS
     }
     rejects: list[dict[str, str]] = []
     n_logs = 0
@@ -220,7 +220,7 @@ def _write_shard(
     files: list[dict[str, Any]] = []
     counts = {}
     for split, tables in per_split.items():
-        for name, schema in DATASET_TABLES.items():
+        for name, schema in INGEST_TABLES.items():
             if not tables[name]:
                 continue
             table = pa.concat_tables(tables[name]).replace_schema_metadata(schema.metadata)
@@ -343,7 +343,7 @@ def _write_marker(staging: Path, result: ShardResult) -> None:
 def _remove_unlisted_parts(staging: Path, results: list[ShardResult]) -> None:
     """Delete part files in staging that no shard of this run wrote (left by an earlier plan)."""
     listed = {f["path"] for r in results for f in r.files}
-    for table in DATASET_TABLES:
+    for table in INGEST_TABLES:
         for path in (staging / table).rglob("*.parquet"):
             if path.relative_to(staging).as_posix() not in listed:
                 path.unlink()
@@ -398,7 +398,7 @@ def build_manifest(
 ) -> dict[str, Any]:
     """The dataset manifest of a finished ingest (deterministic: no timestamps)."""
     tables: dict[str, Any] = {}
-    for name, schema in DATASET_TABLES.items():
+    for name, schema in INGEST_TABLES.items():
         files = [
             {k: f[k] for k in ("path", "split", "rows", "bytes", "sha256")}
             for r in results
