@@ -23,6 +23,7 @@ demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(BIN)/bcsac synth $(DEMO)/logs --logs 6 --minutes 1 --format mcap --seed 0
 	$(BIN)/bcsac ingest $(DEMO)/logs --out $(DEMO)/ds --workers 2
+	$(BIN)/bcsac infer-actions $(DEMO)/ds --workers 2
 	$(BIN)/bcsac validate $(DEMO)/ds
 	$(BIN)/bcsac info $(DEMO)/ds
 

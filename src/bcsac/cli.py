@@ -65,6 +65,12 @@ def _synth_config_cls() -> type:
     return SynthConfig
 
 
+def _actions_config_cls() -> type:
+    from bcsac.inverse_dynamics.config import InverseDynamicsConfig
+
+    return InverseDynamicsConfig
+
+
 @app.callback()
 def _main(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug details.")] = False,
@@ -224,6 +230,104 @@ def _print_rejects(rejects: list[dict[str, str]]) -> None:
     out_console.print(table)
 
 
+@app.command("infer-actions", epilog=_fields_epilog(_actions_config_cls()))
+def infer_actions(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
+    mode: Annotated[
+        str | None, typer.Option("--mode", help="smooth (whole-track fit) or per-step.")
+    ] = None,
+    agents: Annotated[
+        str | None, typer.Option("--agents", help="ego, or vehicles (ego + every vehicle).")
+    ] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
+    engine: Annotated[str, typer.Option("--engine", help="local or ray.")] = "local",
+    cfg_file: Annotated[
+        Path | None,
+        typer.Option("--config", help="TOML file; its \\[infer_actions] table sets config fields."),
+    ] = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Fit expert actions (steer, accel) of the kinematic bicycle to the logged agents of DS.
+
+    Writes DS/actions and a quality summary (corner residuals, open-loop replay drift) into the
+    manifest. A killed run resumes; a rerun with the same config is a no-op.
+
+    Example:  bcsac infer-actions ds/ --agents vehicles --workers 2
+    """
+    from bcsac.inverse_dynamics.config import InverseDynamicsConfig
+    from bcsac.inverse_dynamics.pipeline import infer_actions as run_infer
+
+    extra = [f"{k}={v}" for k, v in (("mode", mode), ("agents", agents)) if v is not None]
+    try:
+        cfg = config.load(InverseDynamicsConfig, cfg_file, "infer_actions")
+        cfg = config.replace_from(cfg, extra + (overrides or []))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise _fail(str(exc)) from exc
+    with _progress() as progress:
+        task = progress.add_task("infer-actions", total=None)
+
+        def on_progress(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=max(total, 1))
+
+        try:
+            report = run_infer(ds, cfg, workers=workers, engine=engine, on_progress=on_progress)
+        except (FileNotFoundError, ValueError) as exc:
+            raise _fail(str(exc)) from exc
+    summary = {
+        "ds": report.ds,
+        "up_to_date": report.up_to_date,
+        "resumed_shards": report.resumed_shards,
+        "rows": report.rows,
+        "quality": report.summary,
+    }
+    if as_json:
+        out_console.print_json(json.dumps(summary))
+        return
+    if report.up_to_date:
+        console.print(f"{report.ds} actions are up to date; nothing to do.")
+    _print_actions_quality(report.summary, f"infer-actions -> {report.ds}/actions")
+
+
+_QUALITY_ROWS = (
+    ("tracks", "tracks"),
+    ("actions", "actions (valid steps)"),
+    ("corner_rmse_p50_m", "corner RMSE p50 (m)"),
+    ("corner_rmse_p95_m", "corner RMSE p95 (m)"),
+    ("replay_drift_p50_m", "replay drift p50 (m)"),
+    ("replay_drift_p95_m", "replay drift p95 (m)"),
+    ("replay_drift_max_m", "replay drift max (m)"),
+    ("at_bound_share", "actions at a bound"),
+    ("infeasible", "infeasible tracks"),
+)
+
+
+def _quality_cell(key: str, value: Any) -> str:
+    if value is None:
+        return "-"
+    if key == "at_bound_share":
+        return f"{100 * value:.2f} %"
+    return str(value) if isinstance(value, int) else f"{value:.4g}"
+
+
+def _print_actions_quality(q: dict[str, Any], title: str) -> None:
+    """The actions quality block of a manifest as a table, with rejects and infeasible egos."""
+    table = Table(title=f"{title} ({q['mode']}, {q['agents']})")
+    table.add_column("")
+    for name in q["groups"]:
+        table.add_column(name, justify="right")
+    for key, label in _QUALITY_ROWS:
+        table.add_row(label, *(_quality_cell(key, g[key]) for g in q["groups"].values()))
+    out_console.print(table)
+    out_console.print(f"skipped tracks (too few valid steps): {q['skipped_tracks']}")
+    if q["infeasible_ego_count"]:
+        shown = ", ".join(q["infeasible_ego_segments"][:10])
+        more = q["infeasible_ego_count"] - min(10, len(q["infeasible_ego_segments"]))
+        tail = f" (+{more} more)" if more > 0 else ""
+        out_console.print(f"segments with an infeasible ego: {shown}{tail}")
+    _print_rejects(q["rejects"])
+
+
 @app.command()
 def info(
     ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
@@ -267,6 +371,8 @@ def info(
     out_console.print(tables)
     out_console.print(f"sources: {data['sources']}   rejected inputs: {len(data['rejects'])}")
     _print_rejects(data["rejects"])
+    if data["quality"].get("actions"):
+        _print_actions_quality(data["quality"]["actions"], "actions quality")
 
 
 @app.command()
