@@ -18,8 +18,9 @@ Definitions (per group: ``ego`` = the logging vehicle, ``others`` = the non-ego 
 A quantile ``q`` is the smallest value ``v`` with at least a share ``q`` of the values ``<= v``
 (numpy's ``method="inverted_cdf"``), read from a histogram of :data:`BINS_PER_DECADE` log-spaced
 bins per decade over ``[HIST_MIN_M, HIST_MAX_M)``: the bin's geometric centre, clipped to the
-exact min and max, so it is within 0.6 % of the true value (values below ``HIST_MIN_M`` count as
-``HIST_MIN_M`` or less, so their absolute error is below it).
+exact min and max, so it is within 0.6 % of the true value. Values below ``HIST_MIN_M`` (zeros
+included) share one bin, read as the exact min (absolute error below ``HIST_MIN_M``); values of
+``HIST_MAX_M`` or more share one bin, read as the exact max.
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ def quantile(hist: dict[str, Any], q: float) -> float | None:
         return None
     rank = max(math.ceil(q * hist["n"]), 1)
     b = int(np.searchsorted(np.cumsum(_dense(hist)), rank))
+    if b == N_BINS - 1:  # overflow: values of HIST_MAX_M or more
+        return float(hist["max"])
     centre = HIST_MIN_M * 10.0 ** ((b - 0.5) / BINS_PER_DECADE) if b > 0 else 0.0
     return float(min(max(centre, hist["min"]), hist["max"]))
 
