@@ -24,7 +24,7 @@ def logs_dir(tmp_path: Path) -> Path:
 def test_help_lists_every_command() -> None:
     result = runner.invoke(app, ["--help"])
     assert result.exit_code == 0
-    for cmd in ("synth", "ingest", "info", "validate"):
+    for cmd in ("synth", "ingest", "infer-actions", "info", "validate"):
         assert cmd in result.output
 
 
@@ -95,7 +95,65 @@ def test_validate_catches_a_corrupted_file(logs_dir: Path, tmp_path: Path) -> No
 
 
 def test_help_teaches_config_fields() -> None:
-    for cmd, field in (("ingest", "max_agents"), ("synth", "hazard_rate_per_min")):
+    for cmd, field in (
+        ("ingest", "max_agents"),
+        ("synth", "hazard_rate_per_min"),
+        ("infer-actions", "min_valid_steps"),
+    ):
         result = runner.invoke(app, [cmd, "--help"], terminal_width=200)
         assert result.exit_code == 0
         assert field in result.output and "Example" in result.output
+
+
+@pytest.fixture
+def ingested(logs_dir: Path, tmp_path: Path) -> Path:
+    ds = tmp_path / "ds"
+    assert runner.invoke(app, ["ingest", str(logs_dir), "--out", str(ds)]).exit_code == 0
+    return ds
+
+
+def test_infer_actions_table_json_and_info(ingested: Path) -> None:
+    ds = str(ingested)
+    result = runner.invoke(app, ["infer-actions", ds, "--agents", "vehicles"], terminal_width=120)
+    assert result.exit_code == 0, result.output
+    for label in ("replay drift p95 (m)", "corner RMSE p50 (m)", "actions at a bound", "others"):
+        assert label in result.stdout
+    again = runner.invoke(app, ["infer-actions", ds, "--agents", "vehicles", "--json"])
+    summary = json.loads(again.stdout)
+    assert summary["up_to_date"] is True and sum(summary["rows"].values()) == 9 * 6
+    ego = summary["quality"]["groups"]["ego"]
+    assert ego["tracks"] == 9 and ego["replay_drift_p95_m"] < 0.2
+    info = runner.invoke(app, ["info", ds], terminal_width=120)
+    assert info.exit_code == 0 and "actions quality" in info.stdout
+    assert "replay drift max (m)" in info.stdout
+    data = json.loads(runner.invoke(app, ["info", ds, "--json"]).stdout)
+    assert data["quality"]["actions"] == summary["quality"]
+    assert data["tables"]["actions"] == summary["rows"]
+    check = runner.invoke(app, ["validate", ds])
+    assert check.exit_code == 0, check.output
+
+
+def test_infer_actions_config_file_and_set(ingested: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "bcsac.toml"
+    cfg.write_text('[infer_actions]\nmode = "per-step"\n')
+    args = ["infer-actions", str(ingested), "--config", str(cfg), "--set", "agents=vehicles"]
+    result = runner.invoke(app, [*args, "--json"])
+    assert result.exit_code == 0, result.output
+    quality = json.loads(result.stdout)["quality"]
+    assert (quality["mode"], quality["agents"]) == ("per-step", "vehicles")
+
+
+def test_infer_actions_bad_options_exit_2(ingested: Path, tmp_path: Path) -> None:
+    ds = str(ingested)
+    for args, message in (
+        (["--mode", "fast"], "mode must be one of smooth, per-step"),
+        (["--agents", "everyone"], "agents must be one of ego, vehicles"),
+        (["--engine", "spark"], "unknown engine"),
+        (["--workers", "0"], "workers must be at least 1"),
+        (["--set", "nope=1"], "no field 'nope'"),
+    ):
+        result = runner.invoke(app, ["infer-actions", ds, *args])
+        assert result.exit_code == 2 and message in result.output, (args, result.output)
+    missing = runner.invoke(app, ["infer-actions", str(tmp_path / "nope")])
+    assert missing.exit_code == 2 and "does not exist" in missing.output
+    assert not (ingested / "actions").exists()
