@@ -219,10 +219,10 @@ def _print_ingest_summary(summary: dict[str, Any]) -> None:
     _print_rejects(summary["rejects"])
 
 
-def _print_rejects(rejects: list[dict[str, str]]) -> None:
+def _print_rejects(rejects: list[dict[str, str]], title: str = "rejected inputs") -> None:
     if not rejects:
         return
-    table = Table(title="rejected inputs", title_style="yellow")
+    table = Table(title=title, title_style="yellow")
     table.add_column("input")
     table.add_column("reason")
     for r in rejects:
@@ -325,7 +325,7 @@ def _print_actions_quality(q: dict[str, Any], title: str) -> None:
         more = q["infeasible_ego_count"] - min(10, len(q["infeasible_ego_segments"]))
         tail = f" (+{more} more)" if more > 0 else ""
         out_console.print(f"segments with an infeasible ego: {shown}{tail}")
-    _print_rejects(q["rejects"])
+    _print_rejects(q["rejects"], "agents files not fitted")
 
 
 @app.command()
