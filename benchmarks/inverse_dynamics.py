@@ -11,12 +11,17 @@ process, pinned to one core, on the same tracks:
                from the logged state to the logged corners of the next step;
 * (c) closed : the closed-form inverse of SPEC section 4 (accel = dv/dt, curvature from dheading).
 
+It also times (d), the same whole-track problem as (a) handed to ``scipy.optimize.least_squares``
+one track at a time with ``jac_sparsity`` (finite differences over the block-banded pattern), to
+show what the batched band solver buys over a general sparse solver.
+
 For each it prints steps/s (median of ``--reps``), action RMSE against the truth, and the replay
 drift against the truth (RMS corner distance of the open-loop replay from the solver's start state,
 pooled over all states of all tracks: p50, p95). (b) is slow, so it runs on the first
 ``--naive-tracks`` tracks, and (a) is timed on those same tracks too for the speed ratio.
 
-Usage:  python benchmarks/inverse_dynamics.py [--tracks 512] [--naive-tracks 16] [--reps 5]
+Usage:  python benchmarks/inverse_dynamics.py [--tracks 512] [--naive-tracks 16] [--sparse-tracks 1]
+                                             [--reps 5]
 """
 
 from __future__ import annotations
@@ -33,10 +38,18 @@ from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
+from scipy.sparse import lil_matrix  # noqa: E402
 
 from bcsac.dynamics import closed_form_inverse, corner_rmse, corners, rollout, step  # noqa: E402
 from bcsac.inverse_dynamics.config import InverseDynamicsConfig  # noqa: E402
-from bcsac.inverse_dynamics.smooth import solve_smooth  # noqa: E402
+from bcsac.inverse_dynamics.smooth import (  # noqa: E402
+    BLOCK,
+    _cost,
+    _residuals,
+    make_problem,
+    solve_smooth,
+    warm_start,
+)
 from bcsac.inverse_dynamics.synthetic import TrueTracks, noisy_tracks, true_tracks  # noqa: E402
 from bcsac.inverse_dynamics.tracks import Tracks  # noqa: E402
 
@@ -75,10 +88,51 @@ def solver_b(tracks: Tracks) -> tuple[np.ndarray, np.ndarray]:
     return states[:, 0], actions
 
 
+def _whole_track_sparsity(n_k: int) -> lil_matrix:
+    """Block pattern of the residuals of ``smooth._residuals`` (in their concatenation order)."""
+    one = [(3, 1), (1, 1)]  # corner (3 per step), speed: block t only
+    two = [(4, 2), (2, 2)]  # dynamics, rate: blocks t and t+1
+    rows: list[tuple[int, int]] = []  # (block, blocks touched) per residual row
+    for per, span in one + two + [(2, 1), (2, 1)]:  # + prior, bound
+        count = n_k if span == 1 else n_k - 1
+        rows += [(k, span) for k in range(count) for _ in range(per)]
+    pattern = lil_matrix((len(rows), n_k * BLOCK), dtype=int)
+    for i, (k, span) in enumerate(rows):
+        pattern[i, k * BLOCK : (k + span) * BLOCK] = 1
+    return pattern
+
+
+def solver_d(tracks: Tracks) -> tuple[np.ndarray, np.ndarray]:
+    """(a)'s problem, scipy's sparse trust-region solver, one track per call."""
+    n_k = T + 1
+    pattern = _whole_track_sparsity(n_k)
+    state0, actions = np.zeros((tracks.num_tracks, 4)), np.zeros((tracks.num_tracks, T, 2))
+    names = ("corner", "speed", "dynamics", "rate", "prior", "bound")
+    for b in range(tracks.num_tracks):
+        p = make_problem(tracks.take(np.array([b])), CFG, DT)
+
+        def fun(zf: np.ndarray, p=p) -> np.ndarray:
+            r = _residuals(zf.reshape(1, n_k, BLOCK), p, jacobians=False)
+            return np.concatenate([r[k].ravel() for k in names])
+
+        z = least_squares(fun, warm_start(p).ravel(), jac_sparsity=pattern, method="trf").x
+        z = z.reshape(n_k, BLOCK)
+        state0[b], actions[b] = z[0, :4], PARAMS.clip(z[:-1, 4:])
+    return state0, actions
+
+
 def solver_c(tracks: Tracks) -> tuple[np.ndarray, np.ndarray]:
     states = tracks.states()
     wheelbase = PARAMS.wheelbase_m(tracks.length_m)
     return states[:, 0], closed_form_inverse(states, wheelbase, DT, PARAMS)
+
+
+def whole_track_cost(tracks: Tracks, state0: np.ndarray, actions: np.ndarray) -> float:
+    """(a)'s objective at the states replayed from ``state0`` with ``actions`` (summed)."""
+    p = make_problem(tracks, CFG, DT)
+    states = rollout(state0, actions, p.wheelbase_m, DT, PARAMS.rear_fraction)
+    z = np.concatenate([states, np.concatenate([actions, actions[:, -1:]], axis=1)], axis=-1)
+    return float(_cost(_residuals(z, p, jacobians=False)).sum())
 
 
 def timed(
@@ -111,16 +165,20 @@ def subset(truth: TrueTracks, n: int) -> TrueTracks:
 
 
 def run_level(
-    truth: TrueTracks, pos_m: float, heading_rad: float, n_naive: int, reps: int, seed: int
+    truth: TrueTracks, noise: tuple[float, float], n_naive: int, n_sparse: int, reps: int
 ) -> dict[str, dict[str, float]]:
-    tracks = noisy_tracks(truth, pos_m, heading_rad, DT, seed)
+    pos_m, heading_rad = noise
+    tracks = noisy_tracks(truth, pos_m, heading_rad, DT, seed=1)
     small = tracks.take(np.arange(n_naive))
     small_truth = subset(truth, n_naive)
+    tiny = tracks.take(np.arange(n_sparse))
     rows: dict[str, dict[str, float]] = {}
     for name, fn, data, ref, r in (
         ("(a) bcsac", solver_a, tracks, truth, reps),
         ("(a) bcsac, naive's tracks", solver_a, small, small_truth, reps),
         ("(b) naive scipy", solver_b, small, small_truth, 1),
+        ("(a) bcsac, (d)'s tracks", solver_a, tiny, subset(truth, n_sparse), reps),
+        ("(d) scipy sparse whole-track", solver_d, tiny, subset(truth, n_sparse), 1),
         ("(c) closed form", solver_c, tracks, truth, reps),
     ):
         rate, (state0, actions) = timed(fn, data, r)
@@ -129,6 +187,8 @@ def run_level(
             "steps_per_s": rate,
             **scores(ref, state0, actions),
         }
+        if data is tiny:
+            rows[name]["cost"] = whole_track_cost(tiny, state0, actions)
     return rows
 
 
@@ -143,6 +203,8 @@ def print_level(label: str, rows: dict[str, dict[str, float]]) -> None:
     ratio = (
         rows["(a) bcsac, naive's tracks"]["steps_per_s"] / rows["(b) naive scipy"]["steps_per_s"]
     )
+    cost_a, cost_d = rows["(a) bcsac, (d)'s tracks"]["cost"], rows["(d) scipy sparse whole-track"]
+    print(f"whole-track cost on (d)'s tracks: (a) {cost_a:.2f}, (d) {cost_d['cost']:.2f}")
     n_naive = rows["(b) naive scipy"]["tracks"]
     print(f"speed ratio (a)/(b) on the same {n_naive:.0f} tracks: {ratio:,.0f}x")
 
@@ -167,6 +229,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tracks", type=int, default=512)
     ap.add_argument("--naive-tracks", type=int, default=16)
+    ap.add_argument("--sparse-tracks", type=int, default=1, help="tracks for (d): ~40 s each")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -177,7 +240,9 @@ def main() -> None:
     results = {}
     for label, pos_m, heading_rad in NOISE:
         print(f"\n== {label}: {pos_m * 100:g} cm position, {heading_rad:g} rad heading noise ==")
-        results[label] = run_level(truth, pos_m, heading_rad, args.naive_tracks, args.reps, 1)
+        results[label] = run_level(
+            truth, (pos_m, heading_rad), args.naive_tracks, args.sparse_tracks, args.reps
+        )
         print_level(label, results[label])
     print("\ntargets at 5 cm noise:")
     for name, ok in check_targets(results["tracked objects"]):

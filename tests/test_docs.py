@@ -32,7 +32,9 @@ def datasets(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-@pytest.mark.parametrize("doc", ["README.md", "docs/dataset.md", "docs/formats.md"])
+@pytest.mark.parametrize(
+    "doc", ["README.md", "docs/dataset.md", "docs/formats.md", "docs/inverse_dynamics.md"]
+)
 def test_python_blocks_run(doc: str, datasets: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     blocks = _blocks(doc)
     assert blocks, f"{doc} has no python examples"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -102,6 +103,28 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _config(cls: type, cfg_file: Path | None, table: str, overrides: list[str]) -> Any:
+    """``cls`` from the TOML ``table`` of ``cfg_file`` with ``--set`` overrides; exit 2 if bad."""
+    try:
+        return config.replace_from(config.load(cls, cfg_file, table), overrides)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise _fail(str(exc)) from exc
+
+
+def _run_with_progress(name: str, run: Callable[[Callable[[int, int], None]], Any]) -> Any:
+    """Call ``run(on_progress)`` under a progress bar over shards; stage errors exit 2."""
+    with _progress() as progress:
+        task = progress.add_task(name, total=None)
+
+        def on_progress(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=max(total, 1))
+
+        try:
+            return run(on_progress)
+        except (FileExistsError, FileNotFoundError, ValueError) as exc:
+            raise _fail(str(exc)) from exc
+
+
 @app.command(epilog=_fields_epilog(_synth_config_cls()))
 def synth(
     out: Annotated[Path, typer.Argument(help="Folder to write the logs into (created).")],
@@ -166,28 +189,19 @@ def ingest(
 
     if not logs.exists():
         raise _fail(f"{logs} does not exist")
-    try:
-        cfg = config.replace_from(config.load(IngestConfig, cfg_file, "ingest"), overrides)
-    except (KeyError, ValueError, TypeError) as exc:
-        raise _fail(str(exc)) from exc
-    with _progress() as progress:
-        task = progress.add_task("ingest", total=None)
-
-        def on_progress(done: int, total: int) -> None:
-            progress.update(task, completed=done, total=max(total, 1))
-
-        try:
-            report = run_ingest(
-                logs,
-                out,
-                cfg,
-                workers=workers,
-                engine=engine,
-                overwrite=overwrite,
-                on_progress=on_progress,
-            )
-        except (FileExistsError, ValueError) as exc:
-            raise _fail(str(exc)) from exc
+    cfg = _config(IngestConfig, cfg_file, "ingest", overrides or [])
+    report = _run_with_progress(
+        "ingest",
+        lambda on_progress: run_ingest(
+            logs,
+            out,
+            cfg,
+            workers=workers,
+            engine=engine,
+            overwrite=overwrite,
+            on_progress=on_progress,
+        ),
+    )
     m = report.manifest
     summary = {
         "out": report.out,
@@ -259,21 +273,13 @@ def infer_actions(
     from bcsac.inverse_dynamics.pipeline import infer_actions as run_infer
 
     extra = [f"{k}={v}" for k, v in (("mode", mode), ("agents", agents)) if v is not None]
-    try:
-        cfg = config.load(InverseDynamicsConfig, cfg_file, "infer_actions")
-        cfg = config.replace_from(cfg, extra + (overrides or []))
-    except (KeyError, ValueError, TypeError) as exc:
-        raise _fail(str(exc)) from exc
-    with _progress() as progress:
-        task = progress.add_task("infer-actions", total=None)
-
-        def on_progress(done: int, total: int) -> None:
-            progress.update(task, completed=done, total=max(total, 1))
-
-        try:
-            report = run_infer(ds, cfg, workers=workers, engine=engine, on_progress=on_progress)
-        except (FileNotFoundError, ValueError) as exc:
-            raise _fail(str(exc)) from exc
+    cfg = _config(InverseDynamicsConfig, cfg_file, "infer_actions", extra + (overrides or []))
+    report = _run_with_progress(
+        "infer-actions",
+        lambda on_progress: run_infer(
+            ds, cfg, workers=workers, engine=engine, on_progress=on_progress
+        ),
+    )
     summary = {
         "ds": report.ds,
         "up_to_date": report.up_to_date,

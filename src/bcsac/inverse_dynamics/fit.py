@@ -31,8 +31,9 @@ class TrackFit:
     state0: np.ndarray
     """(B, 4) start state of the replay (x_m, y_m, heading_rad, speed_mps)."""
     corner_residual_m: np.ndarray
-    """(B, T) RMS corner distance of one forward step from the fit's state at t to the log at t+1
-    (the fitted state in smooth mode, the logged state in per-step mode)."""
+    """(B, T) RMS corner distance between the log at t+1 and one forward step of the action from the
+    logged pose at t (x, y, heading; with the fitted speed in smooth mode, the logged one in
+    per-step mode). Unlike the replay error it does not accumulate, and it includes log noise."""
     replay_error_m: np.ndarray
     """(B, T+1) RMS corner distance between the open-loop replay and the log (0 where invalid)."""
     infeasible: np.ndarray
@@ -58,7 +59,9 @@ def fit_tracks(tracks: Tracks, cfg: InverseDynamicsConfig, dt_s: float) -> Track
         states, actions = logged, solve_per_step(tracks, params, dt_s)
         iters = np.zeros(tracks.num_tracks, dtype=np.int64)
     length, width = tracks.length_m[:, None], tracks.width_m[:, None]
-    pred = step(states[:, :-1], actions, wheelbase[:, None], dt_s, params.rear_fraction)
+    # One step from the logged pose at t (with the fit's speed, which a log may lack) to t + 1.
+    start = np.concatenate([logged[:, :-1, :3], states[:, :-1, 3:]], axis=-1)
+    pred = step(start, actions, wheelbase[:, None], dt_s, params.rear_fraction)
     residual = corner_rmse(pred, logged[:, 1:], length, width)
     replay = rollout(states[:, 0], actions, wheelbase, dt_s, params.rear_fraction)
     replay_err = np.where(tracks.valid, corner_rmse(replay, logged, length, width), 0.0)
