@@ -124,3 +124,23 @@ def test_bicycle_clip_respects_bounds(bad: float) -> None:
     p = BicycleParams(max_steer_rad=0.5, min_accel_mps2=-6, max_accel_mps2=3)
     out = p.clip(np.array([[10.0, 10.0], [-10.0, -10.0], [bad, bad]]))
     assert (out >= p.lower()).all() and (out <= p.upper()).all()
+
+
+def test_torch_step_equals_numpy_step() -> None:
+    import torch
+
+    from bcsac.dynamics import step_torch
+
+    state, action, wb = _random_inputs(300, 6)
+    ours = step_torch(
+        torch.from_numpy(state), torch.from_numpy(action), torch.from_numpy(wb), DT, RF
+    )
+    np.testing.assert_allclose(ours.numpy(), step(state, action, wb, DT, RF), rtol=0, atol=1e-12)
+    as_f32 = step_torch(
+        torch.from_numpy(state).float(),
+        torch.from_numpy(action).float(),
+        torch.from_numpy(wb).float(),
+        DT,
+        RF,
+    )
+    np.testing.assert_allclose(as_f32.numpy(), step(state, action, wb, DT, RF), atol=1e-4)

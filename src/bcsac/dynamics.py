@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 STATE_DIM = 4
 ACTION_DIM = 2
@@ -247,3 +248,29 @@ def closed_form_inverse(
     beta = np.arcsin(np.clip(sin_b, -0.99, 0.99))
     steer = np.arctan(np.tan(beta) / params.rear_fraction)
     return params.clip(np.stack([steer, accel], axis=-1))
+
+
+def step_torch(
+    state: torch.Tensor,
+    action: torch.Tensor,
+    wheelbase_m: torch.Tensor,
+    dt_s: float,
+    rear_fraction: float,
+) -> torch.Tensor:
+    """:func:`step` for torch tensors (the simulator's step; ``tests/test_dynamics.py`` proves the
+    two equal): (..., 4) state, (..., 2) action, (...) wheelbase -> (..., 4)."""
+    x, y, psi, v = state.unbind(-1)
+    steer, accel = action.unbind(-1)
+    beta = torch.atan(rear_fraction * torch.tan(steer))
+    v_mid = v + 0.5 * dt_s * accel
+    omega = v_mid * torch.sin(beta) / (rear_fraction * wheelbase_m)
+    theta = psi + 0.5 * dt_s * omega + beta
+    return torch.stack(
+        [
+            x + v_mid * torch.cos(theta) * dt_s,
+            y + v_mid * torch.sin(theta) * dt_s,
+            psi + omega * dt_s,
+            v + accel * dt_s,
+        ],
+        dim=-1,
+    )

@@ -1,0 +1,77 @@
+"""Configuration of the simulator, its metrics, rewards and observations."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """How scenes are built and judged. Loadable from the ``[sim]`` table of a TOML file."""
+
+    near_miss_m: float = 1.0
+    """A step is a near miss when the ego box comes closer than this to another box (m)."""
+    exact_candidates: int = 16
+    """Agents per step whose exact box distance is computed: the nearest by a cheap lower bound.
+    Exact whenever fewer agents than this are within ``near_miss_m`` (and 1 m) by that bound."""
+    grid_cell_m: float = 10.0
+    """Cell size of the per-segment spatial index over road edges and road points (m)."""
+    edge_margin_m: float = 20.0
+    """A cell lists the road edges within this distance of it; farther from every edge the ego
+    counts as off-road."""
+    edges_per_cell: int = 32
+    """Road-edge segments listed per cell at most (the nearest ones)."""
+    route_spacing_m: float = 2.0
+    """The route polyline is resampled to this spacing."""
+    agent_slots: int = 0
+    """Pad the other-agent slots to at least this many (0: as the dataset has them)."""
+    wheelbase_fraction: float = 0.6
+    """Wheelbase as a fraction of the ego box length (as in inverse dynamics)."""
+    rear_fraction: float = 0.5
+    """Rear axle to box centre, as a fraction of the wheelbase."""
+    max_steer_rad: float = 0.6
+    """Actions are clipped to this tire angle magnitude."""
+    min_accel_mps2: float = -8.0
+    """Actions are clipped to this braking."""
+    max_accel_mps2: float = 4.0
+    """Actions are clipped to this acceleration."""
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The reward of SPEC section 6. Loadable from the ``[reward]`` table of a TOML file."""
+
+    collision_offset_m: float = 1.0
+    """d_c_offset: R_collision = min(d_collision - offset, 0)."""
+    offroad_offset_m: float = 1.0
+    """d_o_offset: R_off-road = clip(-offset - d_to_edge, offroad_min, 0)."""
+    offroad_min: float = -2.0
+    """Lower clip of R_off-road."""
+    collision_weight: float = 1.0
+    """Weight of R_collision (the paper's ablations keep the two weights summing to 2)."""
+    offroad_weight: float = 1.0
+    """Weight of R_off-road."""
+    binary: bool = False
+    """Use -1 on a step with a collision or off-road event, else 0, instead of the shaped terms."""
+    progress_weight: float = 0.0
+    """Weight of an optional progress term: metres advanced along the route this step."""
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """Sizes of the ego-centric observation. Loadable from the ``[observation]`` table."""
+
+    num_agents: int = 16
+    """K nearest other agents."""
+    num_road_points: int = 64
+    """P road-graph points (nearest to the ego's grid cell, from the spatial index)."""
+    num_lights: int = 8
+    """L nearest traffic lights."""
+    num_route_points: int = 16
+    """R route points ahead of the ego, ``route_spacing_m`` apart."""
+    position_scale_m: float = 50.0
+    """Positions are divided by this."""
+    speed_scale_mps: float = 20.0
+    """Velocities are divided by this."""
+    size_scale_m: float = 5.0
+    """Box sizes are divided by this."""
