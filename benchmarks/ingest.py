@@ -7,7 +7,11 @@ then, in this one process and on the same files:
 * ingest  : ``bcsac.ingest.pipeline.ingest`` with ``workers=1`` -> segments/s and ratio ingest/floor
             (target <= 3x);
 * workers : the same ingest with ``workers=2`` -> speed-up (target >= 1.6x);
-* memory  : peak RSS of a fresh ``bcsac ingest`` process on two corpus sizes (must not grow).
+* memory  : peak RSS of a fresh ``bcsac ingest`` process on two corpus sizes (must not grow);
+* bound   : what ingest must do besides computing: decoding every input into a ``RawLog``
+            (``read_unit``) and writing + checksumming its output tables (``write_part_file`` on
+            the tables of one finished ingest). ``(floor + write) / floor`` is the ratio an ingest
+            that computed nothing at all would reach.
 
 Usage:  python benchmarks/ingest.py [--logs 10] [--minutes 8.5] [--reps 3] [--cache DIR]
 """
@@ -24,8 +28,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import pyarrow.parquet as pq
+
+from bcsac.datasets.io import read_manifest, write_part_file
 from bcsac.ingest.config import IngestConfig
-from bcsac.ingest.formats import discover, read_raw_floor
+from bcsac.ingest.formats import discover, read_raw_floor, read_unit
 from bcsac.ingest.pipeline import ingest
 from bcsac.synth import SynthConfig
 from bcsac.synth.corpus import write_corpus
@@ -56,6 +63,36 @@ def time_floor(src: Path) -> float:
     for unit in units:
         read_raw_floor(unit)
     return time.perf_counter() - t0
+
+
+def time_decode(src: Path) -> float:
+    units, _ = discover(src)
+    t0 = time.perf_counter()
+    for unit in units:
+        read_unit(unit)
+    return time.perf_counter() - t0
+
+
+def time_output_write(src: Path, scratch: Path, reps: int) -> float:
+    """Median time to write (zstd Parquet + sha256) the tables of one finished ingest of ``src``."""
+    out = scratch / "ds-write"
+    shutil.rmtree(out, ignore_errors=True)
+    ingest(src, out, IngestConfig())
+    files = [f["path"] for e in read_manifest(out)["tables"].values() for f in e["files"]]
+    tables = [pq.read_table(out / f) for f in files]
+    again = scratch / "rewrite"
+    again.mkdir(exist_ok=True)
+
+    def once() -> float:
+        t0 = time.perf_counter()
+        for i, table in enumerate(tables):
+            write_part_file(table, again / f"{i}.parquet")
+        return time.perf_counter() - t0
+
+    took = median(once, reps)
+    shutil.rmtree(out)
+    shutil.rmtree(again)
+    return took
 
 
 def time_ingest(src: Path, scratch: Path, workers: int) -> tuple[float, int]:
@@ -98,6 +135,8 @@ def bench_format(
     t1 = statistics.median(r[0] for r in runs1)
     t2 = statistics.median(r[0] for r in runs2)
     segments = runs1[0][1]
+    decode = median(lambda: time_decode(big), args.reps)
+    write = time_output_write(big, scratch, args.reps)
     return {
         "format": fmt,
         "corpus_mb": round(size_mb, 1),
@@ -111,6 +150,10 @@ def bench_format(
         "rss_mb_small": round(peak_rss_mb(small, scratch, 1), 1),
         "rss_mb_big": round(peak_rss_mb(big, scratch, 1), 1),
         "segments_small": time_ingest(small, scratch, 1)[1],
+        "decode_s": round(decode, 3),
+        "output_write_s": round(write, 3),
+        "ratio_zero_compute": round((floor + write) / floor, 2),
+        "ratio_decode_write": round((decode + write) / floor, 2),
     }
 
 
