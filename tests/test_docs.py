@@ -33,7 +33,14 @@ def datasets(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.parametrize(
-    "doc", ["README.md", "docs/dataset.md", "docs/formats.md", "docs/inverse_dynamics.md"]
+    "doc",
+    [
+        "README.md",
+        "docs/dataset.md",
+        "docs/formats.md",
+        "docs/inverse_dynamics.md",
+        "docs/metrics.md",
+    ],
 )
 def test_python_blocks_run(doc: str, datasets: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     blocks = _blocks(doc)
