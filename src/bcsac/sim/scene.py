@@ -12,6 +12,7 @@ logged ego position at t = 0), so float32 keeps millimetres even in city-scale m
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 
@@ -73,7 +74,7 @@ class Scene:
     road_valid: torch.Tensor
     """(B, Pm) bool."""
     road_cells: torch.Tensor
-    """(B, C, P) int64: the P road points nearest to each cell's centre, nearest first, -1 padded."""
+    """(B, C, P) int64: the P road points nearest each cell's centre, nearest first, -1 padded."""
     light_xy: torch.Tensor
     """(B, L, 2) float."""
     light_state: torch.Tensor
@@ -103,7 +104,7 @@ class Scene:
 
     def take(self, index: torch.Tensor) -> Scene:
         """The scenes ``index`` (M,) of this batch (int64 tensor)."""
-        out = {}
+        out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, torch.Tensor):
