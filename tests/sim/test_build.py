@@ -118,20 +118,30 @@ def test_actions_of_wrong_length_are_refused() -> None:
         build_scenes(arrays, table)
 
 
-def test_road_edges_are_consecutive_vertices_of_road_edge_polylines(tiny_scene: Scene) -> None:
+def test_road_edges_are_road_edge_polylines_with_straight_runs_merged(tiny_scene: Scene) -> None:
+    """Same polylines (same length, every vertex on an edge), but no vertex where the polyline
+    runs exactly straight on."""
     arrays = tiny_arrays()
     for s in range(2):
         pts = arrays.map_xy[s] - TINY_ORIGIN[s]
         poly, kind = arrays.map_polyline[s], arrays.map_type[s]
-        expected = [
-            (pts[i], pts[i + 1])
+        linked = [
+            i
             for i in range(len(pts) - 1)
             if poly[i] >= 0 and poly[i] == poly[i + 1] and kind[i] == MapFeatureType.ROAD_EDGE
         ]
         n = int(tiny_scene.edge_valid[s].sum())
-        assert n == len(expected) and _np(tiny_scene.edge_valid[s, :n]).all()
-        np.testing.assert_allclose(_np(tiny_scene.edge_a[s, :n]), [a for a, _ in expected], 1e-5)
-        np.testing.assert_allclose(_np(tiny_scene.edge_b[s, :n]), [b for _, b in expected], 1e-5)
+        assert _np(tiny_scene.edge_valid[s, :n]).all() and 0 < n <= len(linked)
+        a, b = _np(tiny_scene.edge_a[s, :n]), _np(tiny_scene.edge_b[s, :n])
+        original = sum(np.linalg.norm(pts[i + 1] - pts[i]) for i in linked)
+        assert np.isclose(np.linalg.norm(b - a, axis=1).sum(), original, rtol=1e-5)
+        for i in linked:  # every original vertex lies on a merged edge
+            d = point_segment_distance(np.repeat(pts[i][None], n, 0), a, b)
+            assert d.min() < 1e-4
+        u = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+        joined = np.linalg.norm(b[:-1] - a[1:], axis=1) < 1e-6
+        turn = np.abs(u[:-1, 0] * u[1:, 1] - u[:-1, 1] * u[1:, 0])
+        assert (turn[joined] > 1e-7).all()
     # counter-clockwise rectangle: the ego (inside) is on the left of every edge of segment 0
     a, b = _np(tiny_scene.edge_a[0]), _np(tiny_scene.edge_b[0])
     cross = (b[:, 0] - a[:, 0]) * (0 - a[:, 1]) - (b[:, 1] - a[:, 1]) * (0 - a[:, 0])
@@ -246,11 +256,11 @@ def _check_edge_cells(scene: Scene, margin: float, per_cell: int) -> int:
 def test_edge_cells_list_every_edge_within_margin(tiny_scene: Scene) -> None:
     cfg = SimConfig()
     assert _check_edge_cells(tiny_scene, cfg.edge_margin_m, cfg.edges_per_cell) == 0
-    assert int((tiny_scene.edge_cells[0] >= 0).sum(-1).max()) > 3
+    assert int((tiny_scene.edge_cells[0] >= 0).sum(-1).max()) >= 2  # a corner cell sees two sides
 
 
 def test_edge_cells_keep_the_nearest_when_full() -> None:
-    cfg = SimConfig(edges_per_cell=3, edge_margin_m=12.0)
+    cfg = SimConfig(edges_per_cell=1, edge_margin_m=12.0)
     scene = build_scenes(tiny_arrays(), None, cfg, obs_cfg=SMALL_OBS)
     assert _check_edge_cells(scene, cfg.edge_margin_m, cfg.edges_per_cell) > 0
 

@@ -347,3 +347,21 @@ def test_float32_and_device_follow_the_inputs() -> None:
         assert di.shape == (2, 3) and di.device == device and di.dtype == dtype
         s = route_arclength(xy[:, 0], ea, h.new_zeros(2, 5), valid)
         assert s.shape == (2,) and s.device == device and s.dtype == dtype
+
+
+def test_box_pair_equals_box_overlap_and_distance() -> None:
+    """The two-frame shortcut used per step agrees with the corner-based reference."""
+    from bcsac.sim.geometry import box_pair
+
+    g = torch.Generator().manual_seed(11)
+    n = 4000
+    a_xy = torch.randn(n, 2, generator=g, dtype=torch.float64) * 100
+    b_xy = a_xy + torch.randn(n, 2, generator=g, dtype=torch.float64) * 4
+    a_h, b_h = (torch.rand(2, n, generator=g, dtype=torch.float64) - 0.5) * 8
+    a_sz = torch.rand(n, 2, generator=g, dtype=torch.float64) * 4 + 0.5
+    b_sz = torch.rand(n, 2, generator=g, dtype=torch.float64) * 4 + 0.5
+    overlap, dist = box_pair(a_xy, a_h, a_sz, b_xy, b_h, b_sz)
+    ca, cb = box_corners(a_xy, a_h, a_sz), box_corners(b_xy, b_h, b_sz)
+    assert overlap.any() and not overlap.all()
+    assert torch.equal(overlap, boxes_overlap(ca, cb))
+    torch.testing.assert_close(dist, box_distance(ca, cb), rtol=0, atol=1e-9)

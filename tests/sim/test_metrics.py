@@ -151,7 +151,7 @@ def test_top_k_shortcut_equals_all_pairs_when_few_are_near() -> None:
     ego_c = box_corners(exy, eh, esz)[:, None]
     ag_c = box_corners(axy, ah, asz)
     pair = torch.where(av, box_distance(ego_c, ag_c), torch.inf)
-    torch.testing.assert_close(exact.min_distance_m, pair.amin(-1), rtol=0, atol=0)
+    torch.testing.assert_close(exact.min_distance_m, pair.amin(-1), rtol=0, atol=1e-9)
     assert torch.equal(exact.collision, (boxes_overlap(ego_c, ag_c) & av).any(-1))
     assert exact.collision.any() and exact.near_miss.any() and not exact.collision.all()
     assert torch.equal(fast.collision, exact.collision)

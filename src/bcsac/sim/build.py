@@ -199,12 +199,46 @@ def _agents(arrays: SegmentArrays, origin: np.ndarray, slots: int) -> dict[str, 
 # ----------------------------------------------------------------------------- map, lights, route
 
 
-def _road_edges(arrays: SegmentArrays, local_xy: np.ndarray) -> dict[str, np.ndarray]:
-    """Consecutive vertices of each ROAD_EDGE polyline -> (S, E, 2) segment ends and (S, E) mask."""
-    same = arrays.map_polyline[:, 1:] == arrays.map_polyline[:, :-1]
-    mask = same & arrays.map_valid[:, 1:] & arrays.map_valid[:, :-1]
-    mask &= arrays.map_type[:, :-1] == MapFeatureType.ROAD_EDGE
-    ends = np.concatenate([local_xy[:, :-1], local_xy[:, 1:]], axis=-1)
+def _dropped_vertices(local_xy: np.ndarray, linked: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """(S, P) bool: road-edge vertices the simplified polylines skip.
+
+    A chord across a run of constant curvature k and length l strays l^2 k / 8 from the arc, so
+    each interior vertex spends sqrt(|turn| * l / (8 tol)) of a budget (l = its mean segment
+    length, turn = its turning angle) and a new vertex is kept each time the running budget of the
+    polyline passes an integer: curves keep a vertex every sqrt(8 tol / k) m, straight runs none,
+    sharp corners all of theirs. Polyline ends are always kept."""
+    d = np.diff(local_xy, axis=1)
+    seg = np.linalg.norm(d, axis=-1)
+    turn = np.abs(
+        np.arctan2(
+            d[:, :-1, 0] * d[:, 1:, 1] - d[:, :-1, 1] * d[:, 1:, 0],
+            (d[:, :-1] * d[:, 1:]).sum(-1),
+        )
+    )
+    interior = np.zeros(linked.shape[:1] + (linked.shape[1] + 1,), bool)
+    interior[:, 1:-1] = linked[:, :-1] & linked[:, 1:]
+    spend = np.zeros(interior.shape)
+    spend[:, 1:-1] = np.sqrt(turn * 0.5 * (seg[:, :-1] + seg[:, 1:]) / (8.0 * tolerance_m))
+    spend = np.where(interior, spend, 1.0)  # a polyline start (or lone vertex) opens a bucket
+    bucket = np.floor(np.cumsum(spend, axis=1))
+    new_bucket = np.ones(interior.shape, bool)
+    new_bucket[:, 1:] = bucket[:, 1:] != bucket[:, :-1]
+    return interior & ~new_bucket
+
+
+def _road_edges(
+    arrays: SegmentArrays, local_xy: np.ndarray, tolerance_m: float
+) -> dict[str, np.ndarray]:
+    """ROAD_EDGE polylines -> (S, E, 2) segment ends and (S, E) mask: consecutive vertices of one
+    polyline after simplifying it to within about ``tolerance_m`` (:func:`_dropped_vertices`)."""
+    is_edge = arrays.map_valid & (arrays.map_type == MapFeatureType.ROAD_EDGE)
+    linked = (arrays.map_polyline[:, 1:] == arrays.map_polyline[:, :-1]) & is_edge[:, 1:]
+    linked &= is_edge[:, :-1]
+    keep = is_edge & ~_dropped_vertices(local_xy, linked, tolerance_m)
+    pts, pts_valid = _padded(keep, local_xy)
+    poly, _ = _padded(keep, arrays.map_polyline[..., None].astype(np.int64))
+    mask = (poly[:, 1:, 0] == poly[:, :-1, 0]) & pts_valid[:, 1:] & pts_valid[:, :-1]
+    ends = np.concatenate([pts[:, :-1], pts[:, 1:]], axis=-1)
     packed, valid = _padded(mask, ends)
     return {"edge_a": packed[..., :2], "edge_b": packed[..., 2:], "edge_valid": valid}
 
@@ -500,7 +534,7 @@ def build_scenes(
     local_map = arrays.map_xy - ego.origin_xy[:, None]
     parts: dict[str, np.ndarray] = {
         **_agents(arrays, ego.origin_xy, cfg.agent_slots),
-        **_road_edges(arrays, local_map),
+        **_road_edges(arrays, local_map, cfg.edge_tolerance_m),
         **_road_points(arrays, local_map),
         **_lights(arrays, ego.origin_xy),
     }
@@ -517,6 +551,8 @@ def build_scenes(
         cfg.edge_margin_m,
         cfg.edges_per_cell,
     )
+    listed = int((parts["edge_cells"] >= 0).sum(-1).max()) if parts["edge_cells"].size else 0
+    parts["edge_cells"] = parts["edge_cells"][..., : max(listed, 1)]  # no all-padding columns
     parts["road_cells"] = road_cell_index(
         grid, parts["road_xy"], parts["road_valid"], obs_cfg.num_road_points
     )

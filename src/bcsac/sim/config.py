@@ -19,8 +19,12 @@ class SimConfig:
     edge_margin_m: float = 20.0
     """A cell lists the road edges within this distance of it; farther from every edge the ego
     counts as off-road."""
-    edges_per_cell: int = 32
-    """Road-edge segments listed per cell at most (the nearest ones)."""
+    edge_tolerance_m: float = 0.02
+    """Road-edge polylines are simplified to within about this distance (m): straight runs become
+    one segment and gentle curves a few, which keeps the per-cell edge lists short."""
+    edges_per_cell: int = 16
+    """Road-edge segments listed per cell at most (the nearest ones); the index is trimmed to the
+    largest count actually listed."""
     route_spacing_m: float = 2.0
     """The route polyline is resampled to this spacing."""
     agent_slots: int = 0

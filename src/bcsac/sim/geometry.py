@@ -100,8 +100,8 @@ def _closest_on_segment(
     d = b - a
     t = ((p - a) * d).sum(-1) / (d * d).sum(-1).clamp_min(_tiny(d))
     t = t.clamp(0.0, 1.0)
-    inner = a + t[..., None] * d
-    closest = torch.where((t <= 0.0)[..., None], a, torch.where((t >= 1.0)[..., None], b, inner))
+    # from the nearer end, so t = 0 gives a and t = 1 gives b bit for bit
+    closest = torch.where((t < 0.5)[..., None], a + t[..., None] * d, b - (1.0 - t)[..., None] * d)
     return closest, t
 
 
@@ -125,6 +125,67 @@ def box_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     vertex of one on an edge of the other, so the min over corners-vs-edges both ways is exact."""
     d = torch.minimum(_corners_to_edges(a, b), _corners_to_edges(b, a))
     return torch.where(boxes_overlap(a, b), torch.zeros_like(d), d)
+
+
+def _in_frame(xy: torch.Tensor, cos_h: torch.Tensor, sin_h: torch.Tensor) -> torch.Tensor:
+    """Rotate offsets (..., N, 2) into a frame with heading (cos, sin) (...,) -> (..., N, 2)."""
+    c, s = cos_h[..., None], sin_h[..., None]
+    return torch.stack([c * xy[..., 0] + s * xy[..., 1], c * xy[..., 1] - s * xy[..., 0]], -1)
+
+
+def _corners_in_frame(
+    rel_xy: torch.Tensor,
+    heading_rad: torch.Tensor,
+    size_m: torch.Tensor,
+    frame_cos: torch.Tensor,
+    frame_sin: torch.Tensor,
+) -> torch.Tensor:
+    """Corners (..., 4, 2) of boxes centred at ``rel_xy`` (..., 2) (relative to the frame's
+    origin), in that frame."""
+    zero = torch.zeros_like(rel_xy)
+    return _in_frame(
+        box_corners(zero, heading_rad, size_m) + rel_xy[..., None, :], frame_cos, frame_sin
+    )
+
+
+def box_pair(
+    a_xy: torch.Tensor,
+    a_heading: torch.Tensor,
+    a_size: torch.Tensor,
+    b_xy: torch.Tensor,
+    b_heading: torch.Tensor,
+    b_size: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`boxes_overlap` and :func:`box_distance` of boxes given by centre (..., 2), heading
+    (...) and size (..., 2), at once and cheaply: each box's corners in the other's frame give
+    the separating-axis depths (the 4 axes are the two frames' axes) and, for disjoint boxes, the
+    exact distance (the nearest corner of either box to the other, as a rectangle). Centres are
+    subtracted first, so the rounding is that of the boxes' gap, not of their map position.
+    Returns overlap bool (...), distance (...) (0 when overlapping)."""
+    rel = b_xy - a_xy
+    ca, sa, cb, sb = a_heading.cos(), a_heading.sin(), b_heading.cos(), b_heading.sin()
+    b_in_a = _corners_in_frame(rel, b_heading, b_size, ca, sa)  # (..., 4, 2)
+    a_in_b = _corners_in_frame(-rel, a_heading, a_size, cb, sb)
+    half_a, half_b = 0.5 * a_size[..., None, :], 0.5 * b_size[..., None, :]
+    depth = torch.cat(
+        [
+            torch.minimum(
+                b_in_a.amax(-2, keepdim=True) + half_a, half_a - b_in_a.amin(-2, keepdim=True)
+            ),
+            torch.minimum(
+                a_in_b.amax(-2, keepdim=True) + half_b, half_b - a_in_b.amin(-2, keepdim=True)
+            ),
+        ],
+        -1,
+    ).amin((-2, -1))
+    scale = torch.maximum(b_in_a.abs().amax((-2, -1)), a_in_b.abs().amax((-2, -1)))
+    tol = (OVERLAP_ULPS * torch.finfo(rel.dtype).eps * scale).clamp_min(OVERLAP_TOL_M)
+    overlap = depth > tol
+    outside = torch.cat(
+        [(b_in_a.abs() - half_a).clamp_min(0), (a_in_b.abs() - half_b).clamp_min(0)], -2
+    )
+    dist = outside.norm(dim=-1).amin(-1)
+    return overlap, torch.where(overlap, torch.zeros_like(dist), dist)
 
 
 def _signed_distance(
@@ -265,6 +326,52 @@ class RoadEdges:
         )
 
 
+@dataclass(frozen=True)
+class RouteTable:
+    """A route's projection candidates, precomputed once per scene: the segments between
+    consecutive valid route points, then the valid points themselves (as zero-length segments),
+    (B, 2R - 1) each."""
+
+    start: torch.Tensor
+    """(B, S, 2) segment starts."""
+    delta: torch.Tensor
+    """(B, S, 2) segment vectors."""
+    inv_len2: torch.Tensor
+    """(B, S) 1 / squared length (0 for a point)."""
+    s_start: torch.Tensor
+    """(B, S) arc length at the start."""
+    s_delta: torch.Tensor
+    """(B, S) arc length along the segment."""
+    valid: torch.Tensor
+    """(B, S) bool."""
+    any_valid: torch.Tensor
+    """(B,) bool: the route has a valid point."""
+
+    @classmethod
+    def build(
+        cls, route_xy: torch.Tensor, route_s: torch.Tensor, route_valid: torch.Tensor
+    ) -> RouteTable:
+        a = torch.cat([route_xy[:, :-1], route_xy], dim=1)
+        b = torch.cat([route_xy[:, 1:], route_xy], dim=1)
+        s_a = torch.cat([route_s[:, :-1], route_s], dim=1)
+        s_b = torch.cat([route_s[:, 1:], route_s], dim=1)
+        valid = torch.cat([route_valid[:, :-1] & route_valid[:, 1:], route_valid], dim=1)
+        d = b - a
+        len2 = (d * d).sum(-1)
+        inv = torch.where(len2 > 0, 1.0 / len2.clamp_min(_tiny(len2)), torch.zeros_like(len2))
+        return cls(a, d, inv, s_a, s_b - s_a, valid, route_valid.any(-1))
+
+    def arclength(self, xy: torch.Tensor) -> torch.Tensor:
+        """(B, 2) points -> (B,) arc length of their projection (see :func:`route_arclength`)."""
+        rel = xy[:, None, :] - self.start
+        t = ((rel * self.delta).sum(-1) * self.inv_len2).clamp(0.0, 1.0)
+        off = rel - t[..., None] * self.delta
+        dist2 = torch.where(self.valid, (off * off).sum(-1), torch.full_like(t, torch.inf))
+        pick = dist2.argmin(-1, keepdim=True)
+        s = (self.s_start + t * self.s_delta).gather(-1, pick).squeeze(-1)
+        return torch.where(self.any_valid, s, torch.zeros_like(s))
+
+
 def route_arclength(
     xy: torch.Tensor, route_xy: torch.Tensor, route_s: torch.Tensor, route_valid: torch.Tensor
 ) -> torch.Tensor:
@@ -274,15 +381,6 @@ def route_arclength(
     The projection is the nearest point over the segments between consecutive valid route points
     (index i and i + 1 both valid) and the valid points themselves (so a one-point route
     projects onto that point); its arc length is interpolated linearly in ``route_s``. A route
-    with no valid point gives 0. Ties (a route passing the point twice) take the first segment."""
-    p = xy[:, None, :]
-    a = torch.cat([route_xy[:, :-1], route_xy], dim=1)  # R - 1 segments, then R points
-    b = torch.cat([route_xy[:, 1:], route_xy], dim=1)
-    s_a = torch.cat([route_s[:, :-1], route_s], dim=1)
-    s_b = torch.cat([route_s[:, 1:], route_s], dim=1)
-    valid = torch.cat([route_valid[:, :-1] & route_valid[:, 1:], route_valid], dim=1)
-    closest, t = _closest_on_segment(p, a, b)
-    dist = torch.where(valid, (p - closest).norm(dim=-1), torch.full_like(t, torch.inf))
-    pick = dist.argmin(-1, keepdim=True)
-    s = (s_a + t * (s_b - s_a)).gather(-1, pick).squeeze(-1)
-    return torch.where(route_valid.any(-1), s, torch.zeros_like(s))
+    with no valid point gives 0. Ties (a route passing the point twice) take the first segment.
+    Callers that project every step build a :class:`RouteTable` once instead."""
+    return RouteTable.build(route_xy, route_s, route_valid).arclength(xy)

@@ -12,9 +12,12 @@ from dataclasses import dataclass, fields
 import torch
 
 from bcsac.sim.config import SimConfig
-from bcsac.sim.geometry import RoadEdges, box_corners, box_distance, boxes_overlap
+from bcsac.sim.geometry import RoadEdges, box_corners, box_pair
 from bcsac.sim.scene import Scene
 
+OFFROAD_TOL_M = 1e-6
+"""A corner counts as off the road only when it is more than this beyond the edge, so a corner on
+the boundary (up to rounding) is on the road."""
 MIN_EXPERT_PROGRESS_M = 1.0
 """Below this expert route progress the ratio is not a quotient (see :func:`progress_ratio`)."""
 
@@ -31,7 +34,8 @@ class StepMetrics:
     near_miss: torch.Tensor
     """bool: ``min_distance_m < near_miss_m``; collision steps are near misses too."""
     offroad: torch.Tensor
-    """bool: some ego corner is off the drivable surface (``edge_distance_m > 0``)."""
+    """bool: some ego corner is off the drivable surface (``edge_distance_m >``
+    :data:`OFFROAD_TOL_M`)."""
     edge_distance_m: torch.Tensor
     """Largest signed road-edge distance over the 4 ego corners: negative on the road, positive
     off-road, +inf where no road edge is near."""
@@ -59,7 +63,8 @@ def _agent_lower_bound_m(
 
 
 def agent_proximity(
-    ego_corners: torch.Tensor,
+    ego_pose: torch.Tensor,
+    ego_size: torch.Tensor,
     agent_xy: torch.Tensor,
     agent_heading: torch.Tensor,
     agent_size: torch.Tensor,
@@ -67,21 +72,23 @@ def agent_proximity(
     candidates: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact overlap and box distance for the ``candidates`` agents with the smallest lower bound
-    ``bound_m`` (B, A) (+inf = invalid): ego corners (B, 4, 2) -> collision (B,) bool,
-    min distance (B,) (0 when colliding, +inf without a valid agent)."""
+    ``bound_m`` (B, A) (+inf = invalid): ego pose (B, 3: x, y, heading) and size (B, 2) ->
+    collision (B,) bool, min distance (B,) (0 when colliding, +inf without a valid agent)."""
     k = min(candidates, bound_m.shape[-1])
     bound_k, idx = torch.topk(bound_m, k, dim=-1, largest=False)
-    corners = box_corners(
-        agent_xy.gather(1, idx[..., None].expand(-1, -1, 2)),
+    pick2 = idx[..., None].expand(-1, -1, 2)
+    overlap, dist = box_pair(
+        ego_pose[:, None, :2],
+        ego_pose[:, None, 2],
+        ego_size[:, None, :],
+        agent_xy.gather(1, pick2),
         agent_heading.gather(1, idx),
-        agent_size.gather(1, idx[..., None].expand(-1, -1, 2)),
-    )  # (B, k, 4, 2)
-    ego = ego_corners[:, None].expand_as(corners)
+        agent_size.gather(1, pick2),
+    )  # (B, k)
     valid = torch.isfinite(bound_k)
-    overlap = boxes_overlap(ego, corners) & valid
-    dist = torch.where(valid, box_distance(ego, corners), torch.full_like(bound_k, torch.inf))
+    dist = torch.where(valid, dist, torch.full_like(bound_k, torch.inf))
     none = bound_m.new_full((bound_m.shape[0], 1), torch.inf)  # keeps the min defined when k == 0
-    return overlap.any(-1), torch.cat([dist, none], -1).amin(-1)
+    return (overlap & valid).any(-1), torch.cat([dist, none], -1).amin(-1)
 
 
 def step_metrics(
@@ -104,8 +111,9 @@ def step_metrics(
     agents are within ``near_miss_m`` by the bound (docs/metrics.md)."""
     ego_corners = box_corners(ego_xy, ego_heading, ego_size)  # (B, 4, 2)
     bound = _agent_lower_bound_m(ego_xy, ego_size, agent_xy, agent_size, agent_valid)
+    ego_pose = torch.cat([ego_xy, ego_heading[:, None]], -1)
     collision, min_distance = agent_proximity(
-        ego_corners, agent_xy, agent_heading, agent_size, bound, cfg.exact_candidates
+        ego_pose, ego_size, agent_xy, agent_heading, agent_size, bound, cfg.exact_candidates
     )
     road = edges if isinstance(edges, RoadEdges) else RoadEdges.from_scene(edges)
     edge_distance = road.signed_distance(ego_corners).amax(-1)
@@ -113,7 +121,7 @@ def step_metrics(
         collision=collision,
         min_distance_m=min_distance,
         near_miss=min_distance < cfg.near_miss_m,
-        offroad=edge_distance > 0.0,
+        offroad=edge_distance > OFFROAD_TOL_M,
         edge_distance_m=edge_distance,
     )
 

@@ -1,0 +1,134 @@
+"""The batched closed-loop simulator: B segments step together.
+
+The ego moves by the shared bicycle model (:func:`bcsac.dynamics.step_torch`) under the policy's
+actions; every other agent replays its log at the same step and exists where its valid mask says.
+Each step yields the safety metrics of the new state, the reward, and (on request) the ego-centric
+observation. No Python loop over segments or agents: one step is a fixed number of tensor ops.
+
+:class:`Simulator` is a thin stateful wrapper over the pure functions of this module.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import torch
+
+from bcsac.dynamics import step_torch
+from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
+from bcsac.sim.geometry import RouteTable
+from bcsac.sim.metrics import StepMetrics, step_metrics
+from bcsac.sim.observations import Observation, observe
+from bcsac.sim.rewards import reward
+from bcsac.sim.scene import Scene
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one simulator step returns (all (B,) unless noted)."""
+
+    ego: torch.Tensor
+    """(B, 4) ego state after the step: x_m, y_m, heading_rad, speed_mps (local frame)."""
+    reward: torch.Tensor
+    """(B,) reward of the new state."""
+    metrics: StepMetrics
+    """Safety metrics of the new state."""
+    progress_m: torch.Tensor
+    """(B,) route arc length advanced since the start of the episode."""
+    obs: Observation | None
+    """The observation of the new state (None when not asked for)."""
+
+
+def action_bounds(cfg: SimConfig, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(2,) lower and upper action bounds with the dtype and device of ``like``."""
+    lo = torch.tensor([-cfg.max_steer_rad, cfg.min_accel_mps2], dtype=like.dtype)
+    hi = torch.tensor([cfg.max_steer_rad, cfg.max_accel_mps2], dtype=like.dtype)
+    return lo.to(like.device), hi.to(like.device)
+
+
+def evaluate_pose(scene: Scene, t: int, pose: torch.Tensor, cfg: SimConfig) -> StepMetrics:
+    """Metrics of ego poses (B, >=3: x, y, heading) against the agents' logged boxes at step t."""
+    return step_metrics(
+        pose[:, :2],
+        pose[:, 2],
+        scene.ego_size,
+        scene.agent_xy[:, :, t],
+        scene.agent_heading[:, :, t],
+        scene.agent_size,
+        scene.agent_valid[:, :, t],
+        scene,
+        cfg,
+    )
+
+
+_ROUTES: dict[int, RouteTable] = {}
+
+
+def route_table(scene: Scene) -> RouteTable:
+    """The scene's :class:`RouteTable`, built on first use and dropped with the scene."""
+    table = _ROUTES.get(id(scene))
+    if table is None:
+        table = _ROUTES[id(scene)] = RouteTable.build(
+            scene.route_xy, scene.route_s, scene.route_valid
+        )
+        weakref.finalize(scene, _ROUTES.pop, id(scene), None)
+    return table
+
+
+def route_position(scene: Scene, pose: torch.Tensor) -> torch.Tensor:
+    """(B,) arc length along the route of the projection of ego positions (B, >=2)."""
+    return route_table(scene).arclength(pose[:, :2])
+
+
+class Simulator:
+    """B segments of a :class:`Scene`, stepped together. ``reset()`` then ``step(action)`` x T."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        sim_cfg: SimConfig | None = None,
+        reward_cfg: RewardConfig | None = None,
+        obs_cfg: ObservationConfig | None = None,
+    ) -> None:
+        self.scene = scene
+        self.sim_cfg = sim_cfg or SimConfig()
+        self.reward_cfg = reward_cfg or RewardConfig()
+        self.obs_cfg = obs_cfg or ObservationConfig()
+        self.wheelbase_m = self.sim_cfg.wheelbase_fraction * scene.ego_size[:, 0]
+        self.lower, self.upper = action_bounds(self.sim_cfg, scene.ego_start)
+        self.t = 0
+        self.ego = scene.ego_start.clone()
+        self.start_s = route_position(scene, self.ego)
+        self.last_s = self.start_s
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.scene.num_steps
+
+    def reset(self, with_obs: bool = True) -> Observation | None:
+        """Back to step 0 at ``scene.ego_start``; returns the first observation if asked."""
+        self.t = 0
+        self.ego = self.scene.ego_start.clone()
+        self.start_s = route_position(self.scene, self.ego)
+        self.last_s = self.start_s
+        return self.observe() if with_obs else None
+
+    def observe(self) -> Observation:
+        return observe(self.scene, self.t, self.ego, self.obs_cfg)
+
+    def step(self, action: torch.Tensor, with_obs: bool = True) -> StepResult:
+        """Apply (B, 2) actions (clipped to the bounds) for one step."""
+        if self.done:
+            raise RuntimeError("the episode is over; call reset()")
+        action = torch.maximum(torch.minimum(action.to(self.ego.dtype), self.upper), self.lower)
+        self.ego = step_torch(
+            self.ego, action, self.wheelbase_m, self.scene.dt_s, self.sim_cfg.rear_fraction
+        )
+        self.t += 1
+        metrics = evaluate_pose(self.scene, self.t, self.ego, self.sim_cfg)
+        s_now = route_position(self.scene, self.ego)
+        r = reward(metrics, s_now - self.last_s, self.reward_cfg)
+        self.last_s = s_now
+        obs = self.observe() if with_obs else None
+        return StepResult(self.ego, r, metrics, s_now - self.start_s, obs)

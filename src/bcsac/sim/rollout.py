@@ -1,0 +1,137 @@
+"""Whole episodes: run a policy over a scene batch, judge the logged ego the same way, and summarise
+a dataset split batch by batch."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bcsac.datasets.io import read_manifest
+from bcsac.sim.build import iter_scene_batches
+from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
+from bcsac.sim.env import Simulator, evaluate_pose, route_position
+from bcsac.sim.metrics import (
+    EpisodeMetrics,
+    StepMetrics,
+    episode_metrics,
+    stack_steps,
+    summarize,
+)
+from bcsac.sim.policies import Policy
+from bcsac.sim.scene import Scene
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One episode of every segment of a scene batch."""
+
+    ego: torch.Tensor
+    """(B, K, 4) simulated ego states, t = 0 ... T."""
+    reward: torch.Tensor
+    """(B, T) reward after each step."""
+    steps: StepMetrics
+    """Per-step metrics, each field (B, T)."""
+    episode: EpisodeMetrics
+    """Per-segment results."""
+
+
+def expert_progress_m(scene: Scene) -> torch.Tensor:
+    """(B,) route arc length the logged ego advanced from t = 0 to t = T."""
+    return route_position(scene, scene.ego_log[:, -1]) - route_position(scene, scene.ego_log[:, 0])
+
+
+@torch.inference_mode()
+def run_episodes(
+    scene: Scene,
+    policy: Policy,
+    sim_cfg: SimConfig | None = None,
+    reward_cfg: RewardConfig | None = None,
+    obs_cfg: ObservationConfig | None = None,
+) -> Rollout:
+    """Run ``policy`` for the T steps of every segment at once (a loop over steps only)."""
+    sim = Simulator(scene, sim_cfg, reward_cfg, obs_cfg)
+    obs = sim.reset(with_obs=policy.needs_observation)
+    states, rewards, per_step = [sim.ego], [], []
+    progress = torch.zeros_like(sim.start_s)
+    for t in range(scene.num_steps):
+        result = sim.step(policy.act(scene, t, sim.ego, obs), with_obs=policy.needs_observation)
+        obs = result.obs
+        states.append(result.ego)
+        rewards.append(result.reward)
+        per_step.append(result.metrics)
+        progress = result.progress_m
+    steps = stack_steps(per_step)
+    return Rollout(
+        ego=torch.stack(states, dim=1),
+        reward=torch.stack(rewards, dim=1),
+        steps=steps,
+        episode=episode_metrics(steps, progress, expert_progress_m(scene)),
+    )
+
+
+@torch.inference_mode()
+def log_episode(scene: Scene, sim_cfg: SimConfig | None = None) -> EpisodeMetrics:
+    """The logged ego judged by the same metrics, at the same steps t = 1 ... T."""
+    cfg = sim_cfg or SimConfig()
+    steps = range(1, scene.num_steps + 1)
+    per_step = [evaluate_pose(scene, t, scene.ego_log[:, t], cfg) for t in steps]
+    progress = expert_progress_m(scene)
+    return episode_metrics(stack_steps(per_step), progress, progress)
+
+
+def concat_episodes(parts: list[EpisodeMetrics]) -> EpisodeMetrics:
+    """Per-segment results of several batches, in order."""
+    names = [f.name for f in fields(EpisodeMetrics)]
+    return EpisodeMetrics(**{n: torch.cat([getattr(p, n) for p in parts]) for n in names})
+
+
+def simulate_split(
+    ds: Path | str,
+    policies: list[Policy],
+    split: str = "train",
+    *,
+    batch_size: int = 256,
+    segment_ids: list[str] | None = None,
+    sim_cfg: SimConfig | None = None,
+    device: str = "cpu",
+    on_batch: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Every segment of ``split`` under each policy and as logged -> ``{name: summary}``.
+
+    ``on_batch(done_segments, total_segments)`` is called after each batch.
+    """
+    cfg = sim_cfg or SimConfig()
+    results: dict[str, list[EpisodeMetrics]] = {p.name: [] for p in policies}
+    results["log"] = []
+    total = len(segment_ids) if segment_ids is not None else split_size(ds, split)
+    done = 0
+    for scene in _batches(ds, split, batch_size, segment_ids, cfg, device):
+        for policy in policies:
+            results[policy.name].append(run_episodes(scene, policy, cfg).episode)
+        results["log"].append(log_episode(scene, cfg))
+        done += scene.batch_size
+        if on_batch is not None:
+            on_batch(done, total)
+    return {name: summarize(concat_episodes(parts)) for name, parts in results.items() if parts}
+
+
+def split_size(ds: Path | str, split: str) -> int:
+    """Segments in ``split`` of dataset ``ds``, from its manifest."""
+    return int(read_manifest(Path(ds))["splits"].get(split, {}).get("segments", 0))
+
+
+def _batches(
+    ds: Path | str,
+    split: str,
+    batch_size: int,
+    segment_ids: list[str] | None,
+    cfg: SimConfig,
+    device: str,
+) -> Iterator[Scene]:
+    yield from iter_scene_batches(
+        ds, split, batch_size, segment_ids=segment_ids, cfg=cfg, device=device
+    )
