@@ -14,6 +14,10 @@ class SimConfig:
     exact_candidates: int = 16
     """Agents per step whose exact box distance is computed: the nearest by a cheap lower bound.
     Exact whenever fewer agents than this are within ``near_miss_m`` (and 1 m) by that bound."""
+    exact_within_m: float = 5.0
+    """The simulator's fast path gives the exact ego-to-agent box distance below this (m) and a
+    lower bound beyond it (collisions, near misses and the collision reward need it only below
+    ``max(near_miss_m, collision_offset_m)``)."""
     grid_cell_m: float = 10.0
     """Cell size of the per-segment spatial index over road edges and road points (m)."""
     edge_margin_m: float = 20.0

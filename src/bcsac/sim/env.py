@@ -18,6 +18,7 @@ import torch
 from bcsac.dynamics import step_torch
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.geometry import RouteTable
+from bcsac.sim.kernel import StepKernel
 from bcsac.sim.metrics import StepMetrics, step_metrics
 from bcsac.sim.observations import Observation, observe
 from bcsac.sim.rewards import reward
@@ -47,8 +48,28 @@ def action_bounds(cfg: SimConfig, like: torch.Tensor) -> tuple[torch.Tensor, tor
     return lo.to(like.device), hi.to(like.device)
 
 
+_KERNELS: dict[int, StepKernel] = {}
+
+
+def step_kernel(scene: Scene) -> StepKernel:
+    """The scene's packed :class:`StepKernel`, built on first use and dropped with the scene."""
+    kernel = _KERNELS.get(id(scene))
+    if kernel is None:
+        kernel = _KERNELS[id(scene)] = StepKernel.build(scene)
+        weakref.finalize(scene, _KERNELS.pop, id(scene), None)
+    return kernel
+
+
 def evaluate_pose(scene: Scene, t: int, pose: torch.Tensor, cfg: SimConfig) -> StepMetrics:
-    """Metrics of ego poses (B, >=3: x, y, heading) against the agents' logged boxes at step t."""
+    """Metrics of ego poses (B, >=3: x, y, heading) against the agents' logged boxes at step t
+    (the fast path of :func:`bcsac.sim.metrics.step_metrics`)."""
+    return step_kernel(scene).metrics(t, pose, cfg)
+
+
+def evaluate_pose_reference(
+    scene: Scene, t: int, pose: torch.Tensor, cfg: SimConfig
+) -> StepMetrics:
+    """:func:`evaluate_pose` by the readable reference implementation."""
     return step_metrics(
         pose[:, :2],
         pose[:, 2],

@@ -330,20 +330,20 @@ class RoadEdges:
 class RouteTable:
     """A route's projection candidates, precomputed once per scene: the segments between
     consecutive valid route points, then the valid points themselves (as zero-length segments),
-    (B, 2R - 1) each."""
+    (B, S = 2R - 1) each, stored as separate x / y tensors (elementwise ops only per call)."""
 
-    start: torch.Tensor
-    """(B, S, 2) segment starts."""
-    delta: torch.Tensor
-    """(B, S, 2) segment vectors."""
+    start_x: torch.Tensor
+    start_y: torch.Tensor
+    delta_x: torch.Tensor
+    delta_y: torch.Tensor
     inv_len2: torch.Tensor
-    """(B, S) 1 / squared length (0 for a point)."""
+    """1 / squared length (0 for a point)."""
     s_start: torch.Tensor
-    """(B, S) arc length at the start."""
+    """Arc length at the segment start."""
     s_delta: torch.Tensor
-    """(B, S) arc length along the segment."""
-    valid: torch.Tensor
-    """(B, S) bool."""
+    """Arc length along the segment."""
+    penalty: torch.Tensor
+    """0 for a valid candidate, a huge squared distance for an invalid one."""
     any_valid: torch.Tensor
     """(B,) bool: the route has a valid point."""
 
@@ -359,17 +359,27 @@ class RouteTable:
         d = b - a
         len2 = (d * d).sum(-1)
         inv = torch.where(len2 > 0, 1.0 / len2.clamp_min(_tiny(len2)), torch.zeros_like(len2))
-        return cls(a, d, inv, s_a, s_b - s_a, valid, route_valid.any(-1))
+        return cls(
+            a[..., 0].contiguous(),
+            a[..., 1].contiguous(),
+            d[..., 0].contiguous(),
+            d[..., 1].contiguous(),
+            inv,
+            s_a,
+            s_b - s_a,
+            (~valid).to(a.dtype) * 1e30,
+            route_valid.any(-1),
+        )
 
     def arclength(self, xy: torch.Tensor) -> torch.Tensor:
         """(B, 2) points -> (B,) arc length of their projection (see :func:`route_arclength`)."""
-        rel = xy[:, None, :] - self.start
-        t = ((rel * self.delta).sum(-1) * self.inv_len2).clamp(0.0, 1.0)
-        off = rel - t[..., None] * self.delta
-        dist2 = torch.where(self.valid, (off * off).sum(-1), torch.full_like(t, torch.inf))
-        pick = dist2.argmin(-1, keepdim=True)
+        rx = xy[:, 0:1] - self.start_x
+        ry = xy[:, 1:2] - self.start_y
+        t = ((rx * self.delta_x + ry * self.delta_y) * self.inv_len2).clamp(0.0, 1.0)
+        ox, oy = rx - t * self.delta_x, ry - t * self.delta_y
+        pick = (ox * ox + oy * oy + self.penalty).argmin(-1, keepdim=True)
         s = (self.s_start + t * self.s_delta).gather(-1, pick).squeeze(-1)
-        return torch.where(self.any_valid, s, torch.zeros_like(s))
+        return s * self.any_valid
 
 
 def route_arclength(

@@ -96,6 +96,10 @@ def observation_shapes(cfg: ObservationConfig) -> dict[str, tuple[int, ...]]:
     }
 
 
+_FAR2 = 1e30
+"""Squared distance added to invalid entries before a nearest search."""
+
+
 def _one_hot(code: torch.Tensor, n: int, dtype: torch.dtype) -> torch.Tensor:
     """(...) int codes -> (..., n) one-hot (codes outside 0..n-1 give all zeros)."""
     return (code[..., None] == torch.arange(n, device=code.device)).to(dtype)
@@ -125,9 +129,9 @@ def _nearest(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, N) offsets from the ego and mask -> indices (B, min(n, N)) of the nearest valid ones,
     nearest first, and their mask (False where fewer are valid)."""
-    dist = torch.where(valid, dx * dx + dy * dy, float("inf"))
+    dist = dx * dx + dy * dy + (~valid) * _FAR2  # additive: torch.where is slow on CPU here
     d, idx = torch.topk(dist, min(n, dist.shape[1]), dim=1, largest=False, sorted=True)
-    return idx, d < float("inf")
+    return idx, d < 0.5 * _FAR2
 
 
 def ego_cell(scene: Scene, xy: torch.Tensor) -> torch.Tensor:
@@ -296,7 +300,7 @@ class Observer:
         """(B, 1, 2) positions -> (B, 1) index of the first route point at or past their
         projection: the nearest valid point, or the next one when the position is beyond it."""
         dx, dy = self._route_x - xy[..., 0], self._route_y - xy[..., 1]
-        near = torch.where(self._route_valid, dx * dx + dy * dy, float("inf")).argmin(1, True)
+        near = (dx * dx + dy * dy + (~self._route_valid) * _FAR2).argmin(1, True)
         row = self._route.index_select(0, (near + self._route_off).view(-1))  # (B, 4)
         along = ((xy[:, 0] - row[:, :2]) * row[:, 2:]).sum(-1, keepdim=True)
         return near + (along > 0).long()  # step is 0 at the end: never past the last point
