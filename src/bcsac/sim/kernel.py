@@ -202,18 +202,17 @@ class StepKernel:
     ) -> torch.Tensor:
         """(B,) largest signed road-edge distance over the ego's 4 corners (inf: no edge near)."""
         e = self.edges
-        idx = e.near(x, y)  # (B, M)
-        ax, ay, dx, dy = e.ax[idx], e.ay[idx], e.dx[idx], e.dy[idx]
-        inv_len2, inv_len = e.inv_len2[idx], e.inv_len[idx]
-        lc, ls = (self.half_l * cos_h)[:, None], (self.half_l * sin_h)[:, None]
-        wc, ws = (self.half_w * cos_h)[:, None], (self.half_w * sin_h)[:, None]
-        out = None
-        for sl, sw in ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)):
-            px = x[:, None] + sl * lc - sw * ws - ax
-            py = y[:, None] + sl * ls + sw * wc - ay
-            signed = _signed_to_segments(px, py, dx, dy, inv_len2, inv_len)
-            out = signed if out is None else torch.maximum(out, signed)
-        assert out is not None
+        idx = e.near(x, y)[:, None, :]  # (B, 1, M): the same candidates for all 4 corners
+        signs_l = x.new_tensor([1.0, 1.0, -1.0, -1.0])
+        signs_w = x.new_tensor([1.0, -1.0, -1.0, 1.0])
+        lx, ly = self.half_l * cos_h, self.half_l * sin_h
+        wx, wy = -self.half_w * sin_h, self.half_w * cos_h
+        cx = (x[:, None] + signs_l * lx[:, None] + signs_w * wx[:, None])[..., None]  # (B, 4, 1)
+        cy = (y[:, None] + signs_l * ly[:, None] + signs_w * wy[:, None])[..., None]
+        signed = _signed_to_segments(
+            cx - e.ax[idx], cy - e.ay[idx], e.dx[idx], e.dy[idx], e.inv_len2[idx], e.inv_len[idx]
+        )  # (B, 4)
+        out = signed.amax(-1)
         return torch.where(out.abs() >= 0.5 * FAR_M, torch.inf, out)
 
 
