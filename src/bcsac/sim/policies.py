@@ -136,7 +136,8 @@ class IdmPolicy:
         interaction = torch.where(
             torch.isfinite(gap_min), (s_star.clamp(min=0) / gap_min) ** 2, torch.zeros_like(v)
         )
-        return a * (1.0 - (v / v0).clamp(min=0) ** 4 - interaction)
+        accel = a * (1.0 - (v / v0).clamp(min=0) ** 4 - interaction)
+        return torch.maximum(accel, -v.clamp(min=0) / scene.dt_s)  # brake to a stop, not reverse
 
 
 def make_policy(name: str) -> Policy:
