@@ -339,6 +339,46 @@ ACTIONS_SCHEMA = pa.schema(
 ``T`` entries; ``replay_error_m`` has ``T + 1`` (one per state). ``s0_*`` is the start state of the
 open-loop replay; ``mode`` is ``smooth`` or ``per-step``."""
 
+LABELS_SCHEMA = pa.schema(
+    [
+        pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("label", pa.int8(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),
+        pa.field("collision", pa.bool_(), nullable=True),
+        pa.field("near_miss", pa.bool_(), nullable=True),
+    ],
+    metadata=_meta("difficulty_labels", 1),
+)
+"""One row per labelled segment, written by ``bcsac difficulty label`` / ``import-labels``.
+
+``label`` is 1 for a hard segment. ``source`` is ``planner:<name>`` (re-simulated with that
+planner: ``collision`` / ``near_miss`` say what it did) or ``user`` (imported; those two are null).
+Imported labels win where both exist."""
+
+DIFFICULTY_SCHEMA = pa.schema(
+    [
+        pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("score", pa.float32(), nullable=False),
+        pa.field("model", pa.string(), nullable=False),
+    ],
+    metadata=_meta("difficulty", 1),
+)
+"""One row per segment, written by ``bcsac difficulty score``: the model's predicted probability
+that the segment is hard, and the model's id (its config hash)."""
+
+BUCKETS_SCHEMA = pa.schema(
+    [
+        pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("bucket", pa.string(), nullable=False),
+        pa.field("score", pa.float32(), nullable=False),
+        pa.field("percentile", pa.float32(), nullable=False),
+    ],
+    metadata=_meta("buckets", 1),
+)
+"""One row per (segment, bucket) membership, written by ``bcsac bucket``: a Top1 segment has rows
+for ``top1``, ``top10``, ``top50`` and ``all``. ``percentile`` (0-100) is the segment's score
+percentile in the reference set."""
+
 INGEST_TABLES: dict[str, pa.Schema] = {
     "segments": SEGMENTS_SCHEMA,
     "agents": AGENTS_SCHEMA,
@@ -347,5 +387,11 @@ INGEST_TABLES: dict[str, pa.Schema] = {
 }
 """Tables that ``bcsac ingest`` writes, by folder name."""
 
-DATASET_TABLES: dict[str, pa.Schema] = {**INGEST_TABLES, "actions": ACTIONS_SCHEMA}
+DATASET_TABLES: dict[str, pa.Schema] = {
+    **INGEST_TABLES,
+    "actions": ACTIONS_SCHEMA,
+    "difficulty_labels": LABELS_SCHEMA,
+    "difficulty": DIFFICULTY_SCHEMA,
+    "buckets": BUCKETS_SCHEMA,
+}
 """Every table a dataset folder may hold, by folder name (ingest's and the later stages')."""
