@@ -1,4 +1,5 @@
-# bcsac: `make demo` runs the pipeline on the built-in synthetic sample, `make test` runs the tests.
+# bcsac: `make demo` runs the pipeline on the built-in synthetic sample (ending with a simulated
+# policy table and $(DEMO)/scene.png), `make test` runs the tests.
 # Both build .venv first when it is missing or pyproject.toml changed.
 
 PYTHON ?= python3
@@ -7,6 +8,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo_out
 PYTEST_ARGS ?=
+# the first train segment id of the demo dataset (evaluated when the recipe line runs)
+FIRST_TRAIN = $$($(BIN)/python -c "from bcsac.sim.selection import split_segment_ids; \
+	print(split_segment_ids('$(DEMO)/ds', 'train')[0])")
 
 .PHONY: setup demo test lint bench clean
 
@@ -26,6 +30,8 @@ demo: $(STAMP)
 	$(BIN)/bcsac infer-actions $(DEMO)/ds --workers 2
 	$(BIN)/bcsac validate $(DEMO)/ds
 	$(BIN)/bcsac info $(DEMO)/ds
+	$(BIN)/bcsac simulate $(DEMO)/ds
+	$(BIN)/bcsac render $(DEMO)/ds $(FIRST_TRAIN) --policy idm --out $(DEMO)/scene.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
+import pyarrow as pa
 import pytest
+import torch
+from PIL import Image
 from typer.testing import CliRunner
 
 from bcsac.cli import app
+from bcsac.datasets.io import read_manifest, write_json_atomic, write_part_file
 from tests.logs import write_mcap_logs
 
 runner = CliRunner()
@@ -24,7 +29,7 @@ def logs_dir(tmp_path: Path) -> Path:
 def test_help_lists_every_command() -> None:
     result = runner.invoke(app, ["--help"])
     assert result.exit_code == 0
-    for cmd in ("synth", "ingest", "infer-actions", "info", "validate"):
+    for cmd in ("synth", "ingest", "infer-actions", "info", "validate", "simulate", "render"):
         assert cmd in result.output
 
 
@@ -99,6 +104,8 @@ def test_help_teaches_config_fields() -> None:
         ("ingest", "max_agents"),
         ("synth", "hazard_rate_per_min"),
         ("infer-actions", "min_valid_steps"),
+        ("simulate", "near_miss_m"),
+        ("render", "edge_margin_m"),
     ):
         result = runner.invoke(app, [cmd, "--help"], terminal_width=200)
         assert result.exit_code == 0
@@ -157,3 +164,172 @@ def test_infer_actions_bad_options_exit_2(ingested: Path, tmp_path: Path) -> Non
     missing = runner.invoke(app, ["infer-actions", str(tmp_path / "nope")])
     assert missing.exit_code == 2 and "does not exist" in missing.output
     assert not (ingested / "actions").exists()
+
+
+# ----------------------------------------------------------------------------- simulate, render
+
+SUMMARY_KEYS = {
+    "episodes",
+    "failure_pct",
+    "collision_pct",
+    "offroad_pct",
+    "near_miss_pct",
+    "progress_ratio_mean",
+}
+
+
+def _train_ids(ds: Path) -> list[str]:
+    from bcsac.sim.selection import split_segment_ids
+
+    return split_segment_ids(ds, "train")
+
+
+def _copy_ds(sim_ds: Path, dest: Path, *, drop_actions: bool = False) -> Path:
+    """A writable copy of the shared simulator dataset, optionally without its actions table."""
+    shutil.copytree(sim_ds, dest)
+    if drop_actions:
+        manifest = read_manifest(dest)
+        del manifest["tables"]["actions"]
+        write_json_atomic(dest / "manifest.json", manifest)
+        shutil.rmtree(dest / "actions")
+    return dest
+
+
+def _simulate_json(*args: str) -> dict:
+    result = runner.invoke(app, ["simulate", *args, "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+def test_simulate_table_has_every_policy_and_the_log(sim_ds: Path) -> None:
+    result = runner.invoke(app, ["simulate", str(sim_ds)])
+    assert result.exit_code == 0, result.output
+    out = result.stdout  # 80 columns: long headers and "log (as recorded)" wrap
+    for label in ("expert", "const-vel", "idm", "log (as", "recorded)", "failure", "near-miss"):
+        assert label in out, label
+    assert "progress" in out and "episodes" in out and "(train, 4 segments)" in out
+    rows = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.strip()}
+    assert rows["expert"][-1] == "4" and rows["log"][-1] == "4"  # episodes
+    assert rows["log"][1:3] == ["0.0", "0.0"]  # the log as recorded neither fails nor collides
+
+
+def test_simulate_json_and_repeated_policy(sim_ds: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(name, raising=False)
+    report = _simulate_json(str(sim_ds), "--policy", "idm", "-p", "const-vel", "-p", "idm")
+    assert list(report["summaries"]) == ["idm", "const-vel", "log"]
+    assert report["segments"] == len(_train_ids(sim_ds)) and report["split"] == "train"
+    for summary in report["summaries"].values():
+        assert set(summary) == SUMMARY_KEYS and summary["episodes"] == report["segments"]
+    assert report["summaries"]["log"]["failure_pct"] == 0.0
+    test = _simulate_json(str(sim_ds), "-p", "expert", "--split", "test", "--batch-size", "1")
+    assert test["split"] == "test" and test["summaries"]["expert"]["episodes"] == 2
+    assert test["threads"] == 1  # the simulator's CPU default
+
+
+def test_simulate_segments_config_and_set(sim_ds: Path, tmp_path: Path) -> None:
+    ids = _train_ids(sim_ds)
+    cfg = tmp_path / "bcsac.toml"
+    cfg.write_text("[sim]\nnear_miss_m = 1000.0\n")  # every episode with an agent near-misses
+    args = [str(sim_ds), "-p", "idm", "--segments", f"{ids[2]},{ids[0]}", "--config", str(cfg)]
+    report = _simulate_json(*args)
+    assert report["segments"] == 2 and report["summaries"]["log"]["near_miss_pct"] == 100.0
+    bad = runner.invoke(app, ["simulate", str(sim_ds), "--set", "nope=1"])
+    assert bad.exit_code == 2 and "no field 'nope'" in bad.output
+
+
+def test_simulate_bad_requests_exit_2(sim_ds: Path, tmp_path: Path) -> None:
+    ds = str(sim_ds)
+    for args, message in (
+        (["-p", "fast"], "unknown policy 'fast'"),
+        (["--segments", "nope_1,nope_2"], "not in split 'train'"),
+        (["--split", "val"], "unknown split 'val'"),
+        (["--batch-size", "0"], "batch size must be at least 1"),
+        (["--bucket", "top10"], "run `bcsac bucket"),
+    ):
+        result = runner.invoke(app, ["simulate", ds, *args], terminal_width=200)
+        assert result.exit_code == 2 and message in result.output, (args, result.output)
+    assert (
+        "nope_1, nope_2"
+        in runner.invoke(
+            app, ["simulate", ds, "--segments", "nope_1,nope_2"], terminal_width=200
+        ).output
+    )
+    missing = runner.invoke(app, ["simulate", str(tmp_path / "nope")])
+    assert missing.exit_code == 2 and "does not exist" in missing.output
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_simulate_cuda_without_a_gpu_exits_2(sim_ds: Path) -> None:
+    result = runner.invoke(app, ["simulate", str(sim_ds), "--device", "cuda"], terminal_width=200)
+    assert result.exit_code == 2 and "no CUDA GPU" in result.output
+
+
+def test_simulate_expert_needs_actions(sim_ds: Path, tmp_path: Path) -> None:
+    ds = str(_copy_ds(sim_ds, tmp_path / "ds", drop_actions=True))
+    result = runner.invoke(app, ["simulate", ds], terminal_width=200)
+    assert result.exit_code == 2 and "bcsac infer-actions" in result.output
+    report = _simulate_json(ds, "-p", "idm")  # the other policies need no actions
+    assert report["summaries"]["idm"]["episodes"] == 4
+
+
+def _write_buckets(ds: Path, rows: dict[str, list[str]]) -> None:
+    """A ``buckets`` table by hand, as ``bcsac bucket`` will write it: {bucket: segment ids}."""
+    table = pa.table(
+        {
+            "segment_id": [s for ids in rows.values() for s in ids],
+            "bucket": [b for b, ids in rows.items() for _ in ids],
+        }
+    )
+    (ds / "buckets" / "split=train").mkdir(parents=True)
+    record = write_part_file(table, ds / "buckets" / "split=train" / "part-000.parquet")
+    record = {**record, "path": "buckets/split=train/part-000.parquet", "split": "train"}
+    manifest = read_manifest(ds)
+    manifest["tables"]["buckets"] = {"stage": "bucket", "rows": {"train": 3}, "files": [record]}
+    write_json_atomic(ds / "manifest.json", manifest)
+
+
+def test_simulate_bucket_filters_to_its_members(sim_ds: Path, tmp_path: Path) -> None:
+    ds = _copy_ds(sim_ds, tmp_path / "ds")
+    ids = _train_ids(ds)
+    _write_buckets(ds, {"top10": [ids[1]], "all": ids})
+    report = _simulate_json(str(ds), "-p", "idm", "--bucket", "top10")
+    assert report["segments"] == 1 and report["summaries"]["idm"]["episodes"] == 1
+    assert _simulate_json(str(ds), "-p", "idm", "--bucket", "all")["segments"] == len(ids)
+    absent = runner.invoke(app, ["simulate", str(ds), "--bucket", "top1"], terminal_width=200)
+    assert absent.exit_code == 2 and "buckets: all, top10" in absent.output
+
+
+def test_render_png_and_found_split(sim_ds: Path, tmp_path: Path) -> None:
+    seg = _train_ids(sim_ds)[0]
+    out = tmp_path / "scene.png"
+    result = runner.invoke(app, ["render", str(sim_ds), seg, "--out", str(out)], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert f"{seg} (train), idm" in result.output
+
+
+def test_render_gif_has_a_frame_every_n_steps(sim_ds: Path, tmp_path: Path) -> None:
+    from bcsac.sim.selection import split_segment_ids
+
+    seg = split_segment_ids(sim_ds, "test")[0]  # found in the test split
+    out = tmp_path / "scene.gif"
+    args = ["render", str(sim_ds), seg, "-p", "const-vel", "--out", str(out), "--every", "50"]
+    result = runner.invoke(app, args, terminal_width=200)
+    assert result.exit_code == 0, result.output
+    with Image.open(out) as gif:
+        assert gif.n_frames == 4  # states 0, 50, 100, 150
+    assert "(test)" in result.output
+
+
+def test_render_bad_requests_exit_2(sim_ds: Path, tmp_path: Path) -> None:
+    ds, seg = str(sim_ds), _train_ids(sim_ds)[0]
+    for args, message in (
+        (["nope_000000", "--out", str(tmp_path / "a.png")], "segment 'nope_000000' is in no split"),
+        ([seg, "--split", "test", "--out", str(tmp_path / "a.png")], "not in split 'test'"),
+        ([seg, "--out", str(tmp_path / "a.jpg")], "must end in .png or .gif"),
+        ([seg, "-p", "fast", "--out", str(tmp_path / "a.png")], "unknown policy"),
+    ):
+        result = runner.invoke(app, ["render", ds, *args], terminal_width=200)
+        assert result.exit_code == 2 and message in result.output, (args, result.output)
+    assert not list(tmp_path.iterdir())

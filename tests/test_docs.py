@@ -40,12 +40,27 @@ def datasets(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "docs/formats.md",
         "docs/inverse_dynamics.md",
         "docs/metrics.md",
+        "docs/simulator.md",
     ],
 )
-def test_python_blocks_run(doc: str, datasets: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_python_blocks_run(
+    doc: str,
+    datasets: Path,
+    request: pytest.FixtureRequest,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     blocks = _blocks(doc)
     assert blocks, f"{doc} has no python examples"
-    # formats.md reads ../shared relative to the repository; the dataset docs read DS / ds
-    monkeypatch.chdir(ROOT if doc == "docs/formats.md" else datasets)
+    # formats.md reads ../shared relative to the repository; the dataset docs read DS / ds;
+    # simulator.md reads DS, the shared synthetic simulator dataset (road edges, lights, actions),
+    # from a folder of its own where it writes its pictures
+    if doc == "docs/formats.md":
+        monkeypatch.chdir(ROOT)
+    elif doc == "docs/simulator.md":
+        (tmp_path / "DS").symlink_to(request.getfixturevalue("sim_ds"), target_is_directory=True)
+        monkeypatch.chdir(tmp_path)
+    else:
+        monkeypatch.chdir(datasets)
     for k, code in enumerate(blocks):
         exec(compile(code, f"{doc} block {k + 1}", "exec"), {"__name__": "__doc_example__"})

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.logging import RichHandler
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -70,6 +71,12 @@ def _actions_config_cls() -> type:
     from bcsac.inverse_dynamics.config import InverseDynamicsConfig
 
     return InverseDynamicsConfig
+
+
+def _sim_config_cls() -> type:
+    from bcsac.sim.config import SimConfig
+
+    return SimConfig
 
 
 @app.callback()
@@ -405,3 +412,143 @@ def validate(
         out_console.print(f"[green]✓[/green] {ds} is valid")
     if problems:
         raise typer.Exit(1)
+
+
+SimConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="TOML file; its \\[sim] table sets config fields."),
+]
+DeviceOpt = Annotated[str, typer.Option("--device", help="cpu or cuda.")]
+PoliciesOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--policy", "-p", help="expert, const-vel or idm (repeatable; default: all three)."
+    ),
+]
+BucketOpt = Annotated[
+    str | None,
+    typer.Option("--bucket", help="Only this difficulty bucket's segments (e.g. top10)."),
+]
+SegmentsOpt = Annotated[
+    str | None, typer.Option("--segments", help="Only these segment ids, comma-separated.")
+]
+ThreadsOpt = Annotated[
+    int | None,
+    typer.Option("--threads", help="torch CPU threads (default 1 unless OMP_NUM_THREADS)."),
+]
+_SUMMARY_COLUMNS = (
+    ("failure_pct", "failure %"),
+    ("collision_pct", "collision %"),
+    ("offroad_pct", "off-road %"),
+    ("near_miss_pct", "near-miss %"),
+    ("progress_ratio_mean", "route progress ratio"),
+)
+
+
+@app.command(epilog=_fields_epilog(_sim_config_cls()))
+def simulate(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
+    policies: PoliciesOpt = None,
+    split: Annotated[str, typer.Option("--split", help="train or test.")] = "train",
+    bucket: BucketOpt = None,
+    segments: SegmentsOpt = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Segments at once.")] = 256,
+    device: DeviceOpt = "cpu",
+    threads: ThreadsOpt = None,
+    cfg_file: SimConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Run policies closed-loop over a split and compare their failure rates with the log.
+
+    Every segment is driven by each policy (the other agents replay their log) and judged by
+    collision, off-road, near miss and route progress; the row "log (as recorded)" judges the
+    logged ego the same way.
+
+    Example:  bcsac simulate ds/ --policy idm --policy const-vel --split test
+    """
+    from bcsac.sim.config import SimConfig
+    from bcsac.sim.pipeline import plan_simulation
+    from bcsac.sim.pipeline import simulate as run_simulate
+
+    cfg = _config(SimConfig, cfg_file, "sim", overrides or [])
+    ids = [s.strip() for s in segments.split(",") if s.strip()] if segments is not None else None
+    try:
+        plan = plan_simulation(
+            ds,
+            policies or ["expert", "const-vel", "idm"],
+            split,
+            segment_ids=ids,
+            bucket=bucket,
+            batch_size=batch_size,
+            device=device,
+            cfg=cfg,
+            threads=threads,
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        raise _fail(str(exc)) from exc
+    report = _run_with_progress("simulate", lambda on_progress: run_simulate(plan, on_progress))
+    if as_json:
+        out_console.print_json(json.dumps(report))
+        return
+    _print_sim_summary(report)
+
+
+def _print_sim_summary(report: dict[str, Any]) -> None:
+    title = f"simulate {report['ds']} ({report['split']}, {report['segments']} segments)"
+    table = Table(title=title, box=box.SIMPLE_HEAD)  # fits 80 columns
+    table.add_column("policy", min_width=9)
+    for _, label in _SUMMARY_COLUMNS:
+        table.add_column(label, justify="right")
+    table.add_column("episodes", justify="right")
+    for name, summary in report["summaries"].items():
+        if name == "log":
+            table.add_section()
+        cells = [
+            f"{summary[key]:.3f}" if key == "progress_ratio_mean" else f"{summary[key]:.1f}"
+            for key, _ in _SUMMARY_COLUMNS
+        ]
+        label = "log (as recorded)" if name == "log" else name
+        table.add_row(label, *cells, str(int(summary["episodes"])))
+    out_console.print(table)
+
+
+@app.command(epilog=_fields_epilog(_sim_config_cls()))
+def render(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
+    segment_id: Annotated[str, typer.Argument(help="The segment to simulate and draw.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="scene.png (a figure) or scene.gif.")],
+    policy: Annotated[
+        str, typer.Option("--policy", "-p", help="expert, const-vel or idm.")
+    ] = "idm",
+    split: Annotated[
+        str | None, typer.Option("--split", help="train or test (default: found).")
+    ] = None,
+    every: Annotated[int, typer.Option("--every", help="GIF: one frame every N steps.")] = 3,
+    device: DeviceOpt = "cpu",
+    cfg_file: SimConfigOpt = None,
+    overrides: SetOpt = None,
+) -> None:
+    """Simulate one segment and draw it: map, agents, route, logged vs simulated ego, failures.
+
+    A .png shows the agents at the first failure (or the last step) with faded boxes before it;
+    a .gif plays the episode. Collisions are red crosses, off-road steps orange dots.
+
+    Example:  bcsac render ds/ 0a1b2c3d_000000 --policy idm --out scene.gif
+    """
+    from bcsac.sim.config import SimConfig
+    from bcsac.sim.pipeline import render_segment
+
+    cfg = _config(SimConfig, cfg_file, "sim", overrides or [])
+    try:
+        report = render_segment(
+            ds, segment_id, out, policy, split, every=every, cfg=cfg, device=device
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        raise _fail(str(exc)) from exc
+    e = report.episode
+    outcome = f"failure at step {e['first_failure_step']}" if e["failure"] else "no failure"
+    console.print(
+        f"wrote {report.path} ({report.frames} frame(s)): {report.segment_id} ({report.split}), "
+        f"{report.policy}, {outcome}, progress ratio {e['progress_ratio']:.3f}"
+    )

@@ -1,5 +1,6 @@
-"""Shared simulator fixtures: a small synthetic dataset with expert actions (built once per test
-session), its train scenes, and a tiny hand-made :class:`SegmentArrays` with known geometry."""
+"""Simulator fixtures: the train scenes of the shared synthetic dataset (``sim_ds``, in
+tests/conftest.py, built once per session) and a tiny hand-made :class:`SegmentArrays` with known
+geometry."""
 
 from __future__ import annotations
 
@@ -9,35 +10,12 @@ import numpy as np
 import pytest
 
 from bcsac.datasets.api import SegmentArrays
-from bcsac.ingest.config import IngestConfig
-from bcsac.ingest.pipeline import ingest
-from bcsac.inverse_dynamics.pipeline import infer_actions
 from bcsac.schema import LightState, MapFeatureType
 from bcsac.sim.build import load_scenes
 from bcsac.sim.scene import Scene
-from bcsac.synth import SynthConfig
-from bcsac.synth.corpus import write_corpus
+from tests.conftest import SIM_INGEST, SIM_SYNTH
 
-SIM_SYNTH = SynthConfig(seed=3, num_logs=3, minutes=0.4)
-"""Three 24 s logs: 4 train and 2 test segments of 10 s, with road edges, lanes and lights."""
-SIM_INGEST = IngestConfig(max_agents=16)
-
-
-@pytest.fixture(scope="session")
-def sim_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A folder holding ``logs/`` and ``DS/``: the ingested synthetic dataset with its ``actions``
-    table (ego actions). About 2 s, once per session; treat it as read-only."""
-    root = tmp_path_factory.mktemp("sim")
-    write_corpus(root / "logs", SIM_SYNTH, "mcap")
-    ingest(root / "logs", root / "DS", SIM_INGEST)
-    infer_actions(root / "DS")
-    return root
-
-
-@pytest.fixture(scope="session")
-def sim_ds(sim_root: Path) -> Path:
-    """The dataset folder of :func:`sim_root`."""
-    return sim_root / "DS"
+__all__ = ["SIM_INGEST", "SIM_SYNTH", "tiny_arrays"]
 
 
 @pytest.fixture(scope="session")
