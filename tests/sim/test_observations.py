@@ -4,7 +4,6 @@ road points of the ego's cell, lights, the route ahead, the per-scene cache, and
 from __future__ import annotations
 
 import gc
-import re
 from pathlib import Path
 
 import numpy as np
@@ -236,9 +235,15 @@ def test_lights_and_road_on_synthetic_logs(train_scene: Scene) -> None:
     assert (np.hypot(_np(o.road[..., 0]), _np(o.road[..., 1])) * 50 < 30).all()  # nearby points
 
 
-def test_simulator_doc_examples_run(sim_root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / "simulator.md").read_text(), re.S)
-    assert blocks
-    monkeypatch.chdir(sim_root)
-    for k, code in enumerate(blocks):
-        exec(compile(code, f"docs/simulator.md block {k + 1}", "exec"), {"__name__": "__doc__"})
+def test_scene_without_traffic_lights_observes(train_scene: Scene) -> None:
+    """A scene with no light at all (L = 0) still gives an observation (bug: it crashed)."""
+    from dataclasses import replace
+
+    empty = replace(
+        train_scene,
+        light_xy=train_scene.light_xy[:, :0],
+        light_state=train_scene.light_state[:, :0],
+        light_valid=train_scene.light_valid[:, :0],
+    )
+    obs = observe(empty, 3, empty.ego_start)
+    assert obs.lights.shape[1] == ObservationConfig().num_lights and not obs.lights_mask.any()

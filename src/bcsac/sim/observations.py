@@ -115,7 +115,7 @@ def _pad(x: torch.Tensor, n: int) -> torch.Tensor:
 def _rows(table: torch.Tensor) -> torch.Tensor:
     """(B, N, F) -> (B * N, F) contiguous, with one zero row when empty (so 0 can be indexed)."""
     flat = table.reshape(-1, table.shape[-1]).contiguous()
-    return flat if flat.shape[0] else torch.zeros_like(flat[:1].expand(1, -1))
+    return flat if flat.shape[0] else flat.new_zeros(1, flat.shape[-1])
 
 
 def _rotate(pairs: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
