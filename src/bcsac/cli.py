@@ -418,7 +418,9 @@ SimConfigOpt = Annotated[
     Path | None,
     typer.Option("--config", help="TOML file; its \\[sim] table sets config fields."),
 ]
-DeviceOpt = Annotated[str, typer.Option("--device", help="cpu or cuda.")]
+DeviceOpt = Annotated[
+    str, typer.Option("--device", help="auto (cuda when a GPU is present, else cpu), cpu or cuda.")
+]
 PoliciesOpt = Annotated[
     list[str] | None,
     typer.Option(
@@ -453,7 +455,7 @@ def simulate(
     bucket: BucketOpt = None,
     segments: SegmentsOpt = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Segments at once.")] = 256,
-    device: DeviceOpt = "cpu",
+    device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
     cfg_file: SimConfigOpt = None,
     overrides: SetOpt = None,
@@ -525,7 +527,7 @@ def render(
         str | None, typer.Option("--split", help="train or test (default: found).")
     ] = None,
     every: Annotated[int, typer.Option("--every", help="GIF: one frame every N steps.")] = 3,
-    device: DeviceOpt = "cpu",
+    device: DeviceOpt = "auto",
     cfg_file: SimConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:

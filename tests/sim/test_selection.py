@@ -77,3 +77,12 @@ def test_cpu_threads_are_restored(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="at least 1"), cpu_threads("cpu", 0):
         pass
     assert torch.get_num_threads() == before
+
+
+def test_auto_device_is_cuda_only_with_a_gpu() -> None:
+    import torch
+
+    from bcsac.sim.pipeline import check_device
+
+    assert check_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert check_device("cpu") == "cpu"

@@ -31,7 +31,10 @@ IMAGE_SUFFIXES = (".png", ".gif")
 
 
 def check_device(device: str) -> str:
-    """``device`` if torch can use it; ValueError for an unknown one or CUDA without a GPU."""
+    """``device`` if torch can use it (``auto``: cuda when a GPU is present, else cpu); ValueError
+    for an unknown one or CUDA without a GPU."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
     try:
         kind = torch.device(device).type
     except RuntimeError as exc:
@@ -214,7 +217,8 @@ def render_segment(
     check_segments(ds, split, [segment_id])
     if name == "expert":
         require_actions(ds, split, [segment_id])
-    with cpu_threads(check_device(device)):
+    device = check_device(device)
+    with cpu_threads(device):
         scene = load_scenes(ds, split, [segment_id], cfg, device=device)
         rollout = run_episodes(scene, make_policy(name), cfg)
     if out.suffix.lower() == ".gif":
