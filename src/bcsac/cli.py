@@ -554,3 +554,232 @@ def render(
         f"wrote {report.path} ({report.frames} frame(s)): {report.segment_id} ({report.split}), "
         f"{report.policy}, {outcome}, progress ratio {e['progress_ratio']:.3f}"
     )
+
+
+# ----------------------------------------------------------------------------- difficulty
+
+
+def _difficulty_config_cls() -> type:
+    from bcsac.difficulty.config import DifficultyConfig
+
+    return DifficultyConfig
+
+
+difficulty_app = typer.Typer(
+    help=(
+        "Difficulty labels and model: label by re-simulation (or import labels), train the "
+        "classifier on the logged scenes, score any dataset.\n\n"
+        "Order:  bcsac difficulty label ds/  ->  train ds/  ->  score ds/  ->  bcsac bucket ds/"
+    ),
+    no_args_is_help=True,
+)
+app.add_typer(difficulty_app, name="difficulty")
+DifficultyConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="TOML file; its \\[difficulty] table sets config fields."),
+]
+
+
+def _difficulty_cfg(cfg_file: Path | None, overrides: list[str]) -> Any:
+    return _config(_difficulty_config_cls(), cfg_file, "difficulty", overrides)
+
+
+def _print_json_or(as_json: bool, data: Any, show: Callable[[], None]) -> None:
+    if as_json:
+        out_console.print_json(json.dumps(data, default=str))
+    else:
+        show()
+
+
+@difficulty_app.command("label", epilog=_fields_epilog(_difficulty_config_cls()))
+def difficulty_label(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder (ingested; actions not needed).")],
+    planner: Annotated[
+        str | None, typer.Option("--planner", help="Reference planner: idm or const-vel.")
+    ] = None,
+    cfg_file: DifficultyConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Re-simulate every segment with the reference planner; a collision or near miss is hard.
+
+    Writes table difficulty_labels (label, source, collision, near_miss) for both splits.
+
+    Example:  bcsac difficulty label ds/ --planner idm --set near_miss_m=0.5
+    """
+    from bcsac.difficulty.pipeline import label
+
+    extra = [f"planner={planner}"] if planner is not None else []
+    cfg = _difficulty_cfg(cfg_file, extra + (overrides or []))
+    report = _run_with_progress(
+        "label", lambda on_progress: label(ds, cfg, on_progress=on_progress)
+    )
+    _print_json_or(as_json, report, lambda: _print_label_report(report, ds))
+
+
+@difficulty_app.command("import-labels")
+def difficulty_import_labels(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder.")],
+    labels: Annotated[
+        Path, typer.Argument(help="Parquet or CSV with columns segment_id and label (0/1).")
+    ],
+    cfg_file: DifficultyConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Use your own labels: they win over planner labels where both exist.
+
+    Example:  bcsac difficulty import-labels ds/ my_labels.parquet
+    """
+    from bcsac.difficulty.pipeline import label
+
+    if not labels.is_file():
+        raise _fail(f"{labels} does not exist")
+    cfg = _difficulty_cfg(cfg_file, overrides or [])
+    report = _run_with_progress(
+        "label",
+        lambda on_progress: label(ds, cfg, on_progress=on_progress, import_path=labels),
+    )
+    _print_json_or(as_json, report, lambda: _print_label_report(report, ds))
+
+
+_LABEL_COLUMNS = (
+    ("segments", "segments"),
+    ("positives", "hard"),
+    ("label_rate", "rate"),
+    ("collisions", "collisions"),
+    ("near_misses", "near misses"),
+    ("user_labels", "user labels"),
+)
+
+
+def _print_label_report(report: dict[str, Any], ds: Path) -> None:
+    if report.get("up_to_date"):
+        console.print(f"{ds} labels are up to date; nothing to do.")
+    table = Table(title=f"difficulty labels -> {ds}")
+    table.add_column("split")
+    for _, head in _LABEL_COLUMNS:
+        table.add_column(head, justify="right")
+    for split, counts in report.get("splits", {}).items():
+        table.add_row(split, *(_fmt(counts.get(k)) for k, _ in _LABEL_COLUMNS))
+    out_console.print(table)
+
+
+@difficulty_app.command("train", epilog=_fields_epilog(_difficulty_config_cls()))
+def difficulty_train(
+    ds: Annotated[Path, typer.Argument(help="A labelled dataset (bcsac difficulty label).")],
+    cfg_file: DifficultyConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train the classifier on the logged scenes of the train split (it never sees a rollout).
+
+    Validation holds out whole vehicle-days; early stopping on the validation loss. Saves
+    DS/models/difficulty.pt and reports ROC-AUC, PR-AUC, calibration error and the base rate.
+
+    Example:  bcsac difficulty train ds/ --set seed=1
+    """
+    from bcsac.difficulty.pipeline import train
+
+    cfg = _difficulty_cfg(cfg_file, overrides or [])
+    report = _run_with_progress(
+        "train", lambda on_progress: train(ds, cfg, on_progress=on_progress)
+    )
+    _print_json_or(as_json, report, lambda: _print_train_report(report, ds))
+
+
+def _print_train_report(report: dict[str, Any], ds: Path) -> None:
+    table = Table(title=f"difficulty model -> {ds}/models/difficulty.pt")
+    table.add_column("rows")
+    for col in ("segments", "base rate", "ROC-AUC", "PR-AUC", "ECE"):
+        table.add_column(col, justify="right")
+    for name in ("train", "val", "test"):
+        block = report.get(name)
+        if not isinstance(block, dict):
+            continue
+        table.add_row(
+            name,
+            str(block.get("n", "")),
+            *(_fmt(block.get(k)) for k in ("base_rate", "roc_auc", "pr_auc", "ece")),
+        )
+    out_console.print(table)
+
+
+def _fmt(value: Any) -> str:
+    return "n/a" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+@difficulty_app.command("score")
+def difficulty_score(
+    ds: Annotated[Path, typer.Argument(help="Any ingested dataset, seen by the model or not.")],
+    model: Annotated[
+        Path | None, typer.Option("--model", help="Model file (default DS/models/difficulty.pt).")
+    ] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Score every segment (predicted probability that it is hard): writes table difficulty.
+
+    Example:  bcsac difficulty score new_ds/ --model ds/models/difficulty.pt
+    """
+    from bcsac.difficulty.pipeline import score
+
+    report = _run_with_progress(
+        "score", lambda on_progress: score(ds, model, on_progress=on_progress)
+    )
+    _print_json_or(
+        as_json,
+        report,
+        lambda: console.print(
+            f"{'up to date: ' if report.get('up_to_date') else ''}scored {report.get('rows')} "
+            f"with model {report.get('model_id')} -> {ds}/difficulty"
+        ),
+    )
+
+
+@app.command("bucket")
+def bucket_cmd(
+    ds: Annotated[Path, typer.Argument(help="A scored dataset (bcsac difficulty score).")],
+    top: Annotated[
+        list[float] | None,
+        typer.Option("--top", help="Top-N %% bucket (repeatable); 1, 10 and 50 always come too."),
+    ] = None,
+    reference: Annotated[
+        Path | None,
+        typer.Option("--reference", help="Scored dataset whose scores set the percentiles."),
+    ] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Cut Top1 / Top10 / Top50 (and any --top N) buckets by score percentile; writes buckets.
+
+    Percentile thresholds come from the reference set (default: DS's own train split). Prints
+    counts and label rates per bucket and split, and saves DS/plots/buckets.png.
+
+    Example:  bcsac bucket ds/ --top 10   then   bcsac simulate ds/ --bucket top10
+    """
+    from bcsac.difficulty.pipeline import bucket
+
+    tops = tuple(sorted({1.0, 10.0, 50.0, *(top or [])}))
+    try:
+        rows = bucket(ds, tops, reference)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        raise _fail(str(exc)) from exc
+    _print_json_or(as_json, rows, lambda: _print_buckets(rows, ds))
+
+
+def _print_buckets(rows: list[dict[str, Any]], ds: Path) -> None:
+    table = Table(title=f"difficulty buckets -> {ds}  (plot: {ds}/plots/buckets.png)")
+    cols = ("split", "bucket", "segments", "labelled", "positives", "label rate", "x all")
+    for col in cols:
+        table.add_column(col, justify="left" if col in ("split", "bucket") else "right")
+    for r in rows:
+        rate = r.get("label_rate")
+        table.add_row(
+            r["split"],
+            r["bucket"],
+            str(r["segments"]),
+            str(r["labelled"]),
+            str(r["positives"]),
+            "n/a" if rate is None else f"{100 * rate:.1f} %",
+            _fmt(r.get("rate_vs_all")),
+        )
+    out_console.print(table)
