@@ -41,6 +41,7 @@ def datasets(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "docs/inverse_dynamics.md",
         "docs/metrics.md",
         "docs/simulator.md",
+        "docs/difficulty.md",  # last: its example adds difficulty tables to DS
     ],
 )
 def test_python_blocks_run(
