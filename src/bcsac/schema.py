@@ -364,7 +364,7 @@ DIFFICULTY_SCHEMA = pa.schema(
     metadata=_meta("difficulty", 1),
 )
 """One row per segment, written by ``bcsac difficulty score``: the model's predicted probability
-that the segment is hard, and the model's id (its config hash)."""
+that the segment is hard, and the model's id (a hash of its weights, statistics, features)."""
 
 BUCKETS_SCHEMA = pa.schema(
     [
