@@ -3,7 +3,7 @@ a dataset split batch by batch."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -109,7 +109,10 @@ def simulate_split(
     results["log"] = []
     total = len(segment_ids) if segment_ids is not None else split_size(ds, split)
     done = 0
-    for scene in _batches(ds, split, batch_size, segment_ids, cfg, device):
+    batches = iter_scene_batches(
+        ds, split, batch_size, segment_ids=segment_ids, cfg=cfg, device=device
+    )
+    for scene in batches:
         for policy in policies:
             results[policy.name].append(run_episodes(scene, policy, cfg).episode)
         results["log"].append(log_episode(scene, cfg))
@@ -123,15 +126,3 @@ def split_size(ds: Path | str, split: str) -> int:
     """Segments in ``split`` of dataset ``ds``, from its manifest."""
     return int(read_manifest(Path(ds))["splits"].get(split, {}).get("segments", 0))
 
-
-def _batches(
-    ds: Path | str,
-    split: str,
-    batch_size: int,
-    segment_ids: list[str] | None,
-    cfg: SimConfig,
-    device: str,
-) -> Iterator[Scene]:
-    yield from iter_scene_batches(
-        ds, split, batch_size, segment_ids=segment_ids, cfg=cfg, device=device
-    )
