@@ -1,0 +1,83 @@
+"""Action spaces of the learned policies, over the simulator's action bounds (:class:`SimConfig`).
+
+- unit actions: the actor's tanh output in [-1, 1]^2, mapped affinely onto
+  [-max_steer_rad, max_steer_rad] x [min_accel_mps2, max_accel_mps2] (so unit 0 is steer 0 and
+  accel (min + max) / 2 = -2 m/s^2 with the default bounds);
+- :class:`ActionGrid`: the BC baseline's 31 x 7 = 217 discrete actions, evenly spaced over the
+  same bounds including the endpoints, indexed steer-major (``index = steer_bin * 7 + accel_bin``).
+
+Env actions are (..., 2) = (steer_rad, accel_mps2). Everything is vectorised torch and keeps the
+device and dtype of its input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from bcsac.sim.config import SimConfig
+from bcsac.sim.env import action_bounds
+
+__all__ = ["ACTION_DIM", "ActionGrid", "to_env", "to_unit"]
+
+ACTION_DIM = 2
+"""(steer, accel)."""
+
+
+def to_unit(env_actions: torch.Tensor, cfg: SimConfig | None = None) -> torch.Tensor:
+    """(..., 2) env actions -> (..., 2) unit actions in [-1, 1] (clipped to the bounds first, as
+    the simulator clips them)."""
+    lo, hi = action_bounds(cfg or SimConfig(), env_actions)
+    unit = 2.0 * (env_actions - lo) / (hi - lo) - 1.0
+    return unit.clamp(-1.0, 1.0)
+
+
+def to_env(unit_actions: torch.Tensor, cfg: SimConfig | None = None) -> torch.Tensor:
+    """(..., 2) unit actions (clipped to [-1, 1]) -> (..., 2) env actions within the bounds."""
+    lo, hi = action_bounds(cfg or SimConfig(), unit_actions)
+    return lo + 0.5 * (unit_actions.clamp(-1.0, 1.0) + 1.0) * (hi - lo)
+
+
+@dataclass(frozen=True)
+class ActionGrid:
+    """The discrete actions of the BC baseline: ``num_steer`` x ``num_accel`` evenly spaced bins
+    over the bounds of ``sim`` (endpoints included)."""
+
+    sim: SimConfig = SimConfig()
+    """The action bounds."""
+    num_steer: int = 31
+    """Steering bins over [-max_steer_rad, max_steer_rad]."""
+    num_accel: int = 7
+    """Acceleration bins over [min_accel_mps2, max_accel_mps2]."""
+
+    def __post_init__(self) -> None:
+        if self.num_steer < 2 or self.num_accel < 2:
+            raise ValueError("ActionGrid needs at least 2 bins per axis")
+
+    @property
+    def num_classes(self) -> int:
+        """num_steer * num_accel (217 by default)."""
+        return self.num_steer * self.num_accel
+
+    def _axes(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(2,) lower bounds, (2,) bin widths, (2,) int64 bins per axis on ``like``'s device."""
+        dtype = like.dtype if like.is_floating_point() else torch.get_default_dtype()
+        lo, hi = action_bounds(self.sim, torch.empty(0, dtype=dtype, device=like.device))
+        bins = torch.tensor([self.num_steer, self.num_accel], device=like.device)
+        return lo, (hi - lo) / (bins - 1).to(dtype), bins
+
+    def index_of(self, env_actions: torch.Tensor) -> torch.Tensor:
+        """(N, 2) env actions -> (N,) int64 class of the nearest bin on each axis (actions beyond
+        the bounds go to the end bins)."""
+        lo, width, bins = self._axes(env_actions)
+        ij = torch.round((env_actions - lo) / width).long()
+        ij = torch.minimum(ij.clamp(min=0), bins - 1)
+        return ij[..., 0] * self.num_accel + ij[..., 1]
+
+    def actions_of(self, index: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """(N,) int classes -> (N, 2) env actions [steer_rad, accel_mps2] at the bin centres."""
+        like = torch.empty(0, dtype=dtype or torch.get_default_dtype(), device=index.device)
+        lo, width, _ = self._axes(like)
+        ij = torch.stack([index // self.num_accel, index % self.num_accel], dim=-1)
+        return lo + ij.to(lo.dtype) * width

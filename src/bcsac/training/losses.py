@@ -1,0 +1,185 @@
+"""The BC-SAC losses (SPEC section 7): pure functions on tensors plus two helpers that run the
+networks for one SAC critic or actor step.
+
+Shapes: N transitions, 2 unit action dimensions. ``alpha`` (the entropy temperature) is a float
+or a 0-d tensor and is used as given: pass ``log_alpha.exp().detach()`` to the critic and actor
+losses, and ``log_alpha`` itself only to :func:`alpha_loss`.
+
+The actor's objective is E_{s,a~pi}[Q(s,a) - alpha log pi(a|s)] + lam E_{(s,a)~D}[log pi(a|s)],
+minimised here as :func:`actor_loss` (the RL step) and :func:`imitation_loss` (the IL step, on
+demonstrations); the critic regresses both heads on the soft Bellman target of the target critic.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Protocol
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch.func import functional_call
+
+from bcsac.sim.observations import Observation
+
+if TYPE_CHECKING:
+    from bcsac.training.networks import Actor, TwinCritic
+
+__all__ = [
+    "TARGET_ENTROPY",
+    "TransitionBatch",
+    "actor_loss",
+    "alpha_loss",
+    "bc_loss",
+    "critic_loss",
+    "imitation_loss",
+    "sac_actor_step_loss",
+    "sac_critic_step_loss",
+    "soft_q_target",
+    "tanh_gaussian_log_prob",
+    "tanh_gaussian_sample",
+]
+
+TARGET_ENTROPY = -2.0
+"""Default SAC target entropy: minus the action dimension."""
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+class TransitionBatch(Protocol):
+    """N transitions (s, a, r, s', done) with unit actions."""
+
+    @property
+    def obs(self) -> Observation: ...
+
+    @property
+    def action(self) -> torch.Tensor:
+        """(N, 2) unit actions in [-1, 1]."""
+        ...
+
+    @property
+    def reward(self) -> torch.Tensor:
+        """(N,) float."""
+        ...
+
+    @property
+    def next_obs(self) -> Observation: ...
+
+    @property
+    def terminal(self) -> torch.Tensor:
+        """(N,) bool: s' ends the episode (no bootstrapping)."""
+        ...
+
+
+def _log_prob_pre_tanh(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """(N,) log-density of the tanh of u, u (N, 2) pre-tanh; log(1 - tanh(u)^2) computed stably
+    as 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mean) * torch.exp(-log_std)
+    gauss = -0.5 * z * z - log_std - _LOG_SQRT_2PI
+    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+    return (gauss - log_det).sum(dim=-1)
+
+
+def tanh_gaussian_log_prob(
+    mean: torch.Tensor, log_std: torch.Tensor, unit_action: torch.Tensor, eps: float = 1e-6
+) -> torch.Tensor:
+    """(N,) log pi(a) of (N, 2) unit actions a under tanh(Normal(mean, exp(log_std))), all (N, 2).
+
+    a is clipped to [-1 + eps, 1 - eps] before u = atanh(a); then
+    log pi(a) = sum_d [log Normal(u_d; mean_d, std_d) - log(1 - tanh(u_d)^2)].
+    """
+    u = torch.atanh(unit_action.clamp(-1.0 + eps, 1.0 - eps))
+    return _log_prob_pre_tanh(mean, log_std, u)
+
+
+def tanh_gaussian_sample(
+    mean: torch.Tensor, log_std: torch.Tensor, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reparameterised (N, 2) unit actions tanh(mean + std * noise) and their (N,) log pi.
+    ``generator`` (on the device of ``mean``) makes the noise reproducible."""
+    noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+    u = mean + torch.exp(log_std) * noise
+    return torch.tanh(u), _log_prob_pre_tanh(mean, log_std, u)
+
+
+def soft_q_target(
+    reward: torch.Tensor,
+    terminal: torch.Tensor,
+    next_q1: torch.Tensor,
+    next_q2: torch.Tensor,
+    next_log_prob: torch.Tensor,
+    alpha: float | torch.Tensor,
+    discount: float,
+) -> torch.Tensor:
+    """(N,) y = r + discount (1 - terminal) (min(q1', q2') - alpha log pi(a'|s')), all (N,)."""
+    soft_value = torch.minimum(next_q1, next_q2) - alpha * next_log_prob
+    return reward + discount * (1.0 - terminal.to(reward.dtype)) * soft_value
+
+
+def critic_loss(q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """mean((q1 - y)^2) + mean((q2 - y)^2) for (N,) q1, q2 and target y (not differentiated)."""
+    y = target.detach()
+    return F.mse_loss(q1, y) + F.mse_loss(q2, y)
+
+
+def actor_loss(
+    log_prob: torch.Tensor, q1: torch.Tensor, q2: torch.Tensor, alpha: float | torch.Tensor
+) -> torch.Tensor:
+    """mean(alpha log pi(a|s) - min(q1, q2)) over (N,) tensors, a sampled from pi."""
+    return (alpha * log_prob - torch.minimum(q1, q2)).mean()
+
+
+def alpha_loss(
+    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float = TARGET_ENTROPY
+) -> torch.Tensor:
+    """-mean(log_alpha (log pi + target_entropy)) with log pi (N,) detached: gradient descent on
+    this raises alpha while the entropy -log pi is below the target."""
+    return -(log_alpha * (log_prob + target_entropy).detach()).mean()
+
+
+def imitation_loss(log_prob_demo: torch.Tensor, lam: float) -> torch.Tensor:
+    """-lam mean(log pi(a_demo | s)) over (N,) demonstration log-probabilities."""
+    return -lam * log_prob_demo.mean()
+
+
+def bc_loss(logits: torch.Tensor, target_index: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of (N, C) logits against (N,) int64 classes."""
+    return F.cross_entropy(logits, target_index)
+
+
+def sac_critic_step_loss(
+    actor: Actor,
+    critic: TwinCritic,
+    target_critic: TwinCritic,
+    batch: TransitionBatch,
+    alpha: float | torch.Tensor,
+    discount: float,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The critic loss of one batch and its (N,) soft target y (detached, for logging).
+
+    a' ~ pi(.|s') and the target critic run without gradients; only ``critic`` gets gradients.
+    """
+    with torch.no_grad():
+        next_action, next_log_prob = actor.sample(batch.next_obs, generator)
+        next_q1, next_q2 = target_critic(batch.next_obs, next_action)
+        y = soft_q_target(
+            batch.reward, batch.terminal, next_q1, next_q2, next_log_prob, alpha, discount
+        )
+    q1, q2 = critic(batch.obs, batch.action)
+    return critic_loss(q1, q2, y), y
+
+
+def sac_actor_step_loss(
+    actor: Actor,
+    critic: TwinCritic,
+    batch: TransitionBatch,
+    alpha: float | torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actor loss of one batch (a ~ pi(.|s), reparameterised) and the (N,) log pi(a|s),
+    detached (for :func:`alpha_loss`). The critic's parameters get no gradient (they are read
+    detached), so the critic's optimiser state is untouched."""
+    action, log_prob = actor.sample(batch.obs, generator)
+    frozen = {name: p.detach() for name, p in critic.named_parameters()}
+    q1, q2 = functional_call(critic, frozen, (batch.obs, action))
+    return actor_loss(log_prob, q1, q2, alpha), log_prob.detach()

@@ -1,0 +1,61 @@
+"""Unit actions and the BC baseline's 31 x 7 action grid."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bcsac.sim.config import SimConfig
+from bcsac.training.actions import ActionGrid, to_env, to_unit
+
+
+def test_unit_mapping_hits_the_bounds_and_round_trips() -> None:
+    env = torch.tensor([[-0.6, -8.0], [0.6, 4.0], [0.0, -2.0], [0.3, 1.0]])
+    unit = to_unit(env)
+    expected = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [0.5, 0.5]])
+    torch.testing.assert_close(unit, expected)
+    torch.testing.assert_close(to_env(unit), env)
+    wild = torch.tensor([[2.0, 50.0], [-2.0, -50.0]])  # beyond the bounds: clipped
+    torch.testing.assert_close(to_unit(wild), torch.tensor([[1.0, 1.0], [-1.0, -1.0]]))
+    torch.testing.assert_close(
+        to_env(3.0 * to_unit(wild)), torch.tensor([[0.6, 4.0], [-0.6, -8.0]])
+    )
+
+
+def test_unit_mapping_follows_the_config_and_keeps_dtype() -> None:
+    cfg = SimConfig(max_steer_rad=0.5, min_accel_mps2=-6.0, max_accel_mps2=2.0)
+    env = to_env(torch.tensor([[0.0, 0.0]], dtype=torch.float64), cfg)
+    assert env.dtype == torch.float64
+    torch.testing.assert_close(env, torch.tensor([[0.0, -2.0]], dtype=torch.float64))
+    torch.testing.assert_close(
+        to_unit(torch.tensor([[0.25, 2.0]]), cfg), torch.tensor([[0.5, 1.0]])
+    )
+
+
+def test_grid_has_217_classes_with_endpoints() -> None:
+    grid = ActionGrid()
+    assert grid.num_classes == 31 * 7 == 217
+    every = grid.actions_of(torch.arange(217))
+    assert every.shape == (217, 2)
+    torch.testing.assert_close(every[0], torch.tensor([-0.6, -8.0]))
+    torch.testing.assert_close(every[-1], torch.tensor([0.6, 4.0]))
+    torch.testing.assert_close(every[6], torch.tensor([-0.6, 4.0]))  # steer-major
+    torch.testing.assert_close(every[7], torch.tensor([-0.6 + 0.04, -8.0]))  # steer bin 0.04 rad
+    assert torch.unique(every[:, 1]).tolist() == pytest.approx([-8, -6, -4, -2, 0, 2, 4])
+    # (0 rad, 0 m/s^2) is steer bin 15 and accel bin 4
+    assert grid.index_of(torch.tensor([[0.0, 0.0]])).tolist() == [15 * 7 + 4]
+
+
+def test_grid_round_trips() -> None:
+    grid = ActionGrid()
+    index = torch.arange(grid.num_classes)
+    assert torch.equal(grid.index_of(grid.actions_of(index)), index)
+    assert grid.index_of(grid.actions_of(index)).dtype == torch.int64
+    gen = torch.Generator().manual_seed(0)
+    env = torch.rand(4096, 2, generator=gen) * torch.tensor([1.6, 16.0]) - torch.tensor([0.8, 10])
+    back = grid.actions_of(grid.index_of(env))
+    half_bin = torch.tensor([0.02, 1.0]) + 1e-6
+    inside = env.clamp(torch.tensor([-0.6, -8.0]), torch.tensor([0.6, 4.0]))
+    assert ((back - inside).abs() <= half_bin).all()  # nearest bin of the clipped action
+    assert (back[:, 0].abs() <= 0.6 + 1e-6).all()
+    assert ((back[:, 1] >= -8.0) & (back[:, 1] <= 4.0)).all()
