@@ -1,4 +1,5 @@
-"""CliRunner tests of ``bcsac difficulty label|import-labels|train|score`` and ``bcsac bucket``."""
+"""CliRunner tests of ``bcsac difficulty label|import-labels|train|features|score`` and
+``bcsac bucket``."""
 
 from __future__ import annotations
 
@@ -50,7 +51,9 @@ def test_label_train_score_bucket(hazard_ds: Path, tmp_path: Path) -> None:
     metrics = _json(["difficulty", "train", str(ds), "--set", "max_epochs=20"])
     assert isinstance(metrics, dict) and {"roc_auc", "pr_auc", "ece", "base_rate"} <= set(metrics)
     assert (ds / "models" / "difficulty.pt").is_file()
-    scored = _json(["difficulty", "score", str(ds)])
+    feats = _json(["difficulty", "features", str(ds), "--workers", "2"])
+    assert isinstance(feats, dict) and feats["up_to_date"]  # train computed and cached them
+    scored = _json(["difficulty", "score", str(ds), "--workers", "2"])
     assert isinstance(scored, dict) and sum(scored["rows"].values()) > 0
     rows = _json(["bucket", str(ds), "--top", "5"])
     assert isinstance(rows, list)

@@ -570,6 +570,7 @@ difficulty_app = typer.Typer(
         "Difficulty labels and model: label by re-simulation (or import labels), train the "
         "classifier on the logged scenes, score any dataset.\n\n"
         "Order:  bcsac difficulty label ds/  ->  train ds/  ->  score ds/  ->  bcsac bucket ds/"
+        "  (train and score compute and cache the features: difficulty features ds/)"
     ),
     no_args_is_help=True,
 )
@@ -668,6 +669,7 @@ def _print_label_report(report: dict[str, Any], ds: Path) -> None:
 @difficulty_app.command("train", epilog=_fields_epilog(_difficulty_config_cls()))
 def difficulty_train(
     ds: Annotated[Path, typer.Argument(help="A labelled dataset (bcsac difficulty label).")],
+    workers: DifficultyWorkersOpt = 1,
     cfg_file: DifficultyConfigOpt = None,
     overrides: SetOpt = None,
     as_json: JsonOpt = False,
@@ -683,7 +685,7 @@ def difficulty_train(
 
     cfg = _difficulty_cfg(cfg_file, overrides or [])
     report = _run_with_progress(
-        "train", lambda on_progress: train(ds, cfg, on_progress=on_progress)
+        "train", lambda on_progress: train(ds, cfg, on_progress=on_progress, workers=workers)
     )
     _print_json_or(as_json, report, lambda: _print_train_report(report, ds))
 
@@ -709,22 +711,62 @@ def _fmt(value: Any) -> str:
     return "n/a" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
+DifficultyWorkersOpt = Annotated[
+    int, typer.Option("--workers", min=1, help="Processes computing the features (per shard).")
+]
+
+
+@difficulty_app.command("features", epilog=_fields_epilog(_difficulty_config_cls()))
+def difficulty_features(
+    ds: Annotated[Path, typer.Argument(help="Any ingested dataset.")],
+    workers: DifficultyWorkersOpt = 1,
+    cfg_file: DifficultyConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compute the logged-scene features once and cache them (table difficulty_features).
+
+    train and score run this step themselves when the cache is missing or stale; run it on its
+    own to spread the work over processes. Scoring from the cache reads one small table.
+
+    Example:  bcsac difficulty features ds/ --workers 2
+    """
+    from bcsac.difficulty.pipeline import features
+
+    cfg = _difficulty_cfg(cfg_file, overrides or [])
+    report = _run_with_progress(
+        "features", lambda on_progress: features(ds, cfg, on_progress=on_progress,
+                                                 workers=workers)
+    )
+    _print_json_or(
+        as_json,
+        report,
+        lambda: console.print(
+            f"{'up to date: ' if report.get('up_to_date') else ''}features of "
+            f"{report.get('rows')} segments -> {ds}/difficulty_features"
+        ),
+    )
+
+
 @difficulty_app.command("score")
 def difficulty_score(
     ds: Annotated[Path, typer.Argument(help="Any ingested dataset, seen by the model or not.")],
     model: Annotated[
         Path | None, typer.Option("--model", help="Model file (default DS/models/difficulty.pt).")
     ] = None,
+    workers: DifficultyWorkersOpt = 1,
     as_json: JsonOpt = False,
 ) -> None:
     """Score every segment (predicted probability that it is hard): writes table difficulty.
+
+    Reads the cached features (table difficulty_features), computing them first when missing.
 
     Example:  bcsac difficulty score new_ds/ --model ds/models/difficulty.pt
     """
     from bcsac.difficulty.pipeline import score
 
     report = _run_with_progress(
-        "score", lambda on_progress: score(ds, model, on_progress=on_progress)
+        "score", lambda on_progress: score(ds, model, on_progress=on_progress, workers=workers)
     )
     _print_json_or(
         as_json,

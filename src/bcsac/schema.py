@@ -366,6 +366,19 @@ DIFFICULTY_SCHEMA = pa.schema(
 """One row per segment, written by ``bcsac difficulty score``: the model's predicted probability
 that the segment is hard, and the model's id (a hash of its weights, statistics, features)."""
 
+FEATURES_SCHEMA = pa.schema(
+    [
+        pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("features", pa.list_(pa.float32()), nullable=False),
+    ],
+    metadata=_meta("difficulty_features", 1),
+)
+"""One row per segment, written by the first difficulty step that needs them (``bcsac difficulty
+train`` or ``score``): the logged-scene features the classifier reads, in the order the
+manifest's ``stages.difficulty_features.config.feature_names`` lists (see
+``docs/difficulty.md``). A cache: it is recomputed when the ``agents`` / ``segments`` tables or
+the feature settings change."""
+
 BUCKETS_SCHEMA = pa.schema(
     [
         pa.field("segment_id", pa.string(), nullable=False),
@@ -391,6 +404,7 @@ DATASET_TABLES: dict[str, pa.Schema] = {
     **INGEST_TABLES,
     "actions": ACTIONS_SCHEMA,
     "difficulty_labels": LABELS_SCHEMA,
+    "difficulty_features": FEATURES_SCHEMA,
     "difficulty": DIFFICULTY_SCHEMA,
     "buckets": BUCKETS_SCHEMA,
 }

@@ -17,7 +17,7 @@ from bcsac.datasets.inspect import validate_dataset
 from bcsac.difficulty import pipeline as stages
 from bcsac.difficulty.config import DifficultyConfig
 from bcsac.difficulty.evaluate import roc_auc
-from bcsac.difficulty.features import segment_features, segment_keys
+from bcsac.difficulty.features import FEATURE_NAMES, segment_features, segment_keys
 from bcsac.difficulty.labels import label_array
 from bcsac.difficulty.model import load_model, save_model, validation_mask
 from bcsac.ingest.config import IngestConfig
@@ -54,7 +54,8 @@ def test_stages_add_their_tables_and_the_dataset_validates(run: dict[str, Any]) 
     ds = run["ds"]
     manifest = json.loads((ds / "manifest.json").read_text())
     for table, stage in (("difficulty_labels", "difficulty_label"), ("difficulty",
-                         "difficulty_score"), ("buckets", "bucket")):
+                         "difficulty_score"), ("buckets", "bucket"),
+                         ("difficulty_features", "difficulty_features")):
         assert manifest["tables"][table]["stage"] == stage
         assert set(manifest["stages"][stage]) >= {"config", "config_hash", "inputs"}
     assert manifest["stages"]["difficulty_train"]["model"]["path"] == "models/difficulty.pt"
@@ -120,6 +121,31 @@ def test_two_feature_workers_give_the_same_features(run: dict[str, Any]) -> None
         np.testing.assert_array_equal(a, b)
 
 
+def test_the_features_table_caches_what_the_logs_give(run: dict[str, Any]) -> None:
+    ds = run["ds"]
+    manifest = json.loads((ds / "manifest.json").read_text())
+    entry = manifest["stages"]["difficulty_features"]
+    assert entry["config"]["feature_names"] == list(FEATURE_NAMES)
+    assert manifest["tables"]["difficulty_features"]["stage"] == "difficulty_features"
+    for split in ("train", "test"):
+        ids, keys, x = stages.cached_features(ds, split, DifficultyConfig())
+        fresh = segment_features(ds, split)
+        np.testing.assert_array_equal(ids, fresh[0])
+        np.testing.assert_array_equal(keys, fresh[1])
+        np.testing.assert_array_equal(x, fresh[2])
+
+
+def test_other_feature_settings_recompute_the_cache(small_ds: Path) -> None:
+    first = stages.features(small_ds)
+    assert not first["up_to_date"] and first["rows"] == {"train": 4, "test": 2}
+    assert stages.features(small_ds)["up_to_date"]
+    strided = DifficultyConfig(time_stride=3)
+    assert not stages.features(small_ds, strided)["up_to_date"]
+    _, _, x = stages.cached_features(small_ds, "train", strided)
+    np.testing.assert_array_equal(x, segment_features(small_ds, "train", strided)[2])
+    assert validate_dataset(small_ds) == []
+
+
 def test_rerun_is_a_no_op(run: dict[str, Any]) -> None:
     ds = run["ds"]
     manifest = (ds / "manifest.json").read_bytes()
@@ -153,6 +179,21 @@ def test_a_dataset_the_model_never_saw(run: dict[str, Any], small_ds: Path) -> N
     assert validate_dataset(small_ds) == []
     entry = json.loads((small_ds / "manifest.json").read_text())["stages"]["bucket"]
     assert entry["config"]["reference"] == str(run["ds"].resolve())
+
+
+def test_a_model_of_an_older_format_is_retrained(
+    run: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A model file this bcsac would refuse to read is never taken as up to date (before the
+    fix, train reported the old model and score then failed with "retrain it")."""
+    ds = tmp_path / "DS"
+    shutil.copytree(run["ds"], ds)
+    monkeypatch.setattr("bcsac.difficulty.model.TRANSFORM", "a-newer-transform")
+    with pytest.raises(ValueError, match="retrain"):
+        load_model(ds / "models" / "difficulty.pt")
+    stages.train(ds)
+    assert load_model(ds / "models" / "difficulty.pt").feature_names == FEATURE_NAMES
+    assert sum(stages.score(ds)["rows"].values()) > 0
 
 
 def test_a_model_with_other_features_is_refused(run: dict[str, Any], small_ds: Path) -> None:

@@ -254,6 +254,12 @@ def probabilities(model: DifficultyModel, x: np.ndarray) -> np.ndarray:
     return out
 
 
+def model_format() -> dict[str, Any]:
+    """What makes a saved model readable by this bcsac: a model saved with another format needs
+    retraining (``bcsac difficulty train`` compares this with the stored model's)."""
+    return {"format": MODEL_FORMAT, "version": MODEL_VERSION, "transform": TRANSFORM}
+
+
 def save_model(path: Path | str, model: DifficultyModel) -> str:
     """Write the model to one file (``torch.save`` of a plain dict) atomically; returns its
     SHA-256."""
@@ -315,6 +321,7 @@ __all__ = [
     "build_mlp",
     "key_fraction",
     "load_model",
+    "model_format",
     "pos_weight",
     "probabilities",
     "save_model",

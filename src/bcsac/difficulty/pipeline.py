@@ -57,16 +57,17 @@ from bcsac.difficulty.buckets import (
 )
 from bcsac.difficulty.config import DifficultyConfig, dict_hash, feature_config
 from bcsac.difficulty.evaluate import binary_metrics
-from bcsac.difficulty.features import FEATURE_NAMES, segment_features, shard_jobs
+from bcsac.difficulty.features import FEATURE_NAMES, segment_features, segment_keys, shard_jobs
 from bcsac.difficulty.labels import import_labels, label_array, label_segments, merge_labels
-from bcsac.difficulty.model import load_model, save_model, train_model
+from bcsac.difficulty.model import load_model, model_format, save_model, train_model
 from bcsac.difficulty.score import check_feature_names, score_segments
-from bcsac.schema import BUCKETS_SCHEMA, DIFFICULTY_SCHEMA, LABELS_SCHEMA
+from bcsac.schema import BUCKETS_SCHEMA, DIFFICULTY_SCHEMA, FEATURES_SCHEMA, LABELS_SCHEMA
 
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "test")
 LABELS_TABLE, SCORES_TABLE, BUCKETS_TABLE = "difficulty_labels", "difficulty", "buckets"
+FEATURES_TABLE = STAGE_FEATURES = "difficulty_features"
 STAGE_LABEL, STAGE_TRAIN = "difficulty_label", "difficulty_train"
 STAGE_SCORE, STAGE_BUCKET = "difficulty_score", "bucket"
 MODEL_PATH = "models/difficulty.pt"
@@ -254,6 +255,64 @@ def label(
     return {"up_to_date": False, "splits": summary}
 
 
+# ----------------------------------------------------------------------------- features
+
+
+def _features_entry(manifest: dict[str, Any], cfg: DifficultyConfig) -> dict[str, Any]:
+    config = {**cfg.stage_config("features"), "feature_names": list(FEATURE_NAMES)}
+    return _stage_entry(config, inputs_record(manifest, FEATURE_TABLES))
+
+
+def features(
+    ds: Path | str,
+    cfg: DifficultyConfig | None = None,
+    *,
+    on_progress: ProgressFn | None = None,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Compute the logged-scene features of every segment and cache them in the
+    ``difficulty_features`` table (skipped while the table matches the ``agents`` and
+    ``segments`` tables and the feature settings). Returns ``{"up_to_date", "rows"}``;
+    ``on_progress(done, total)`` counts ingest shards."""
+    cfg = cfg or DifficultyConfig()
+    ds, manifest = _dataset(ds)
+    _require(manifest, ds, "agents", "bcsac ingest")
+    entry = _features_entry(manifest, cfg)
+    if _up_to_date(ds, manifest, STAGE_FEATURES, entry, FEATURES_TABLE):
+        return {"up_to_date": True, "rows": manifest["tables"][FEATURES_TABLE]["rows"]}
+    splits = _splits(manifest)
+    shards = {s: len(shard_jobs(ds, s, cfg)) for s in splits}
+    per_split, done = {}, 0
+    for split in splits:
+        progress = _offset_progress(on_progress, done, sum(shards.values()))
+        ids, _, x = segment_features(ds, split, cfg, progress, workers)
+        done += shards[split]
+        values = pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1), pa.float32()),
+                                                   len(FEATURE_NAMES))
+        per_split[split] = pa.Table.from_arrays(
+            [pa.array(ids, pa.string()), values.cast(pa.list_(pa.float32()))],
+            schema=FEATURES_SCHEMA,
+        )
+    publish_table(ds, FEATURES_TABLE, FEATURES_SCHEMA, per_split, STAGE_FEATURES, entry)
+    return {"up_to_date": False, "rows": {s: t.num_rows for s, t in per_split.items()}}
+
+
+def cached_features(
+    ds: Path, split: str, cfg: DifficultyConfig, workers: int = 1,
+    on_progress: ProgressFn | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(segment ids (N,) sorted, vehicle-day keys (N,), X (N, F) float32) of a split, from the
+    ``difficulty_features`` table (computed first by :func:`features` when missing or stale)."""
+    features(ds, cfg, workers=workers, on_progress=on_progress)
+    ids, keys = segment_keys(ds, split)
+    table = read_table(ds, FEATURES_TABLE, split).sort_by("segment_id")
+    cached = table["segment_id"].to_numpy(zero_copy_only=False).astype(str)
+    if len(cached) != len(ids) or (cached != ids).any():
+        raise ValueError(f"{ds}: the {FEATURES_TABLE} table does not cover split {split!r}")
+    flat = pc.list_flatten(table["features"]).to_numpy()
+    return ids, keys, flat.astype(np.float32, copy=False).reshape(len(ids), len(FEATURE_NAMES))
+
+
 # ----------------------------------------------------------------------------- train
 
 
@@ -261,7 +320,7 @@ def _labelled_features(
     ds: Path, split: str, cfg: DifficultyConfig, workers: int = 1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(ids, vehicle-day keys, X, y) of the split's labelled segments."""
-    ids, keys, x = segment_features(ds, split, cfg, workers=workers)
+    ids, keys, x = cached_features(ds, split, cfg, workers)
     y = label_array(read_table(ds, LABELS_TABLE, split), ids)
     ok = y >= 0
     return ids[ok], keys[ok], x[ok], y[ok]
@@ -287,7 +346,9 @@ def train(
             f"{ds} has no difficulty labels; run bcsac difficulty label {ds} first"
         )
     inputs = inputs_record(manifest, FEATURE_TABLES + (LABELS_TABLE,))
-    entry = _stage_entry(cfg.stage_config("train"), inputs)
+    config = {**cfg.stage_config("train"), "model_format": model_format(),
+              "feature_names": list(FEATURE_NAMES)}
+    entry = _stage_entry(config, inputs)
     model_file = ds / MODEL_PATH
     stored = manifest.get("stages", {}).get(STAGE_TRAIN, {})
     if (
@@ -350,20 +411,16 @@ def score(
     path = Path(model_path) if model_path is not None else ds / MODEL_PATH
     model = load_model(path)
     check_feature_names(model, FEATURE_NAMES)
-    features = feature_config(model.config)
-    config = {"model_id": model.model_id, "features": features.stage_config("features")}
+    feature_cfg = feature_config(model.config)
+    config = {"model_id": model.model_id, "features": feature_cfg.stage_config("features")}
     entry = _stage_entry(config, inputs_record(manifest, FEATURE_TABLES))
     if _up_to_date(ds, manifest, STAGE_SCORE, entry, SCORES_TABLE):
         log.info("%s difficulty scores are up to date; nothing to do", ds)
         return {"up_to_date": True, "model_id": model.model_id,
                 "rows": manifest["tables"][SCORES_TABLE]["rows"]}
-    splits = _splits(manifest)
-    shards = {s: len(shard_jobs(ds, s)) for s in splits}
-    per_split, done = {}, 0
-    for split in splits:
-        progress = _offset_progress(on_progress, done, sum(shards.values()))
-        ids, _, x = segment_features(ds, split, features, progress, workers)
-        done += shards[split]
+    per_split = {}
+    for split in _splits(manifest):
+        ids, _, x = cached_features(ds, split, feature_cfg, workers, on_progress)
         per_split[split] = pa.Table.from_arrays(
             [pa.array(ids, pa.string()), pa.array(score_segments(model, x), pa.float32()),
              pa.array(np.full(len(ids), model.model_id, dtype=object), pa.string())],
