@@ -369,12 +369,14 @@ that the segment is hard, and the model's id (a hash of its weights, statistics,
 FEATURES_SCHEMA = pa.schema(
     [
         pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("vehicle_day", pa.string(), nullable=False),
         pa.field("features", pa.list_(pa.float32()), nullable=False),
     ],
     metadata=_meta("difficulty_features", 1),
 )
 """One row per segment, written by the first difficulty step that needs them (``bcsac difficulty
-train`` or ``score``): the logged-scene features the classifier reads, in the order the
+train`` or ``score``): the segment's ``vehicle_id|day`` (the unit of validation hold-out) and the
+logged-scene features the classifier reads, in the order the
 manifest's ``stages.difficulty_features.config.feature_names`` lists (see
 ``docs/difficulty.md``). A cache: it is recomputed when the ``agents`` / ``segments`` tables or
 the feature settings change."""

@@ -57,7 +57,7 @@ from bcsac.difficulty.buckets import (
 )
 from bcsac.difficulty.config import DifficultyConfig, dict_hash, feature_config
 from bcsac.difficulty.evaluate import binary_metrics
-from bcsac.difficulty.features import FEATURE_NAMES, segment_features, segment_keys, shard_jobs
+from bcsac.difficulty.features import FEATURE_NAMES, segment_features, shard_jobs
 from bcsac.difficulty.labels import import_labels, label_array, label_segments, merge_labels
 from bcsac.difficulty.model import load_model, model_format, save_model, train_model
 from bcsac.difficulty.score import check_feature_names, score_segments
@@ -259,7 +259,8 @@ def label(
 
 
 def _features_entry(manifest: dict[str, Any], cfg: DifficultyConfig) -> dict[str, Any]:
-    config = {**cfg.stage_config("features"), "feature_names": list(FEATURE_NAMES)}
+    config = {**cfg.stage_config("features"), "feature_names": list(FEATURE_NAMES),
+              "schema_version": schema_version(FEATURES_SCHEMA)}
     return _stage_entry(config, inputs_record(manifest, FEATURE_TABLES))
 
 
@@ -285,12 +286,13 @@ def features(
     per_split, done = {}, 0
     for split in splits:
         progress = _offset_progress(on_progress, done, sum(shards.values()))
-        ids, _, x = segment_features(ds, split, cfg, progress, workers)
+        ids, keys, x = segment_features(ds, split, cfg, progress, workers)
         done += shards[split]
         values = pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1), pa.float32()),
                                                    len(FEATURE_NAMES))
         per_split[split] = pa.Table.from_arrays(
-            [pa.array(ids, pa.string()), values.cast(pa.list_(pa.float32()))],
+            [pa.array(ids, pa.string()), pa.array(keys, pa.string()),
+             values.cast(pa.list_(pa.float32()))],
             schema=FEATURES_SCHEMA,
         )
     publish_table(ds, FEATURES_TABLE, FEATURES_SCHEMA, per_split, STAGE_FEATURES, entry)
@@ -304,11 +306,9 @@ def cached_features(
     """(segment ids (N,) sorted, vehicle-day keys (N,), X (N, F) float32) of a split, from the
     ``difficulty_features`` table (computed first by :func:`features` when missing or stale)."""
     features(ds, cfg, workers=workers, on_progress=on_progress)
-    ids, keys = segment_keys(ds, split)
     table = read_table(ds, FEATURES_TABLE, split).sort_by("segment_id")
-    cached = table["segment_id"].to_numpy(zero_copy_only=False).astype(str)
-    if len(cached) != len(ids) or (cached != ids).any():
-        raise ValueError(f"{ds}: the {FEATURES_TABLE} table does not cover split {split!r}")
+    ids = table["segment_id"].to_numpy(zero_copy_only=False).astype(str)
+    keys = table["vehicle_day"].to_numpy(zero_copy_only=False).astype(str)
     flat = pc.list_flatten(table["features"]).to_numpy()
     return ids, keys, flat.astype(np.float32, copy=False).reshape(len(ids), len(FEATURE_NAMES))
 
