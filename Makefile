@@ -1,5 +1,6 @@
-# bcsac: `make demo` runs the pipeline on the built-in synthetic sample (ending with a simulated
-# policy table and $(DEMO)/scene.png), `make test` runs the tests.
+# bcsac: `make demo` runs the pipeline on the built-in synthetic sample (a simulated policy table,
+# $(DEMO)/scene.png, difficulty labels / model / scores, and the bucket table with
+# $(DEMO)/ds/plots/buckets.png), `make test` runs the tests.
 # Both build .venv first when it is missing or pyproject.toml changed.
 
 PYTHON ?= python3
@@ -25,13 +26,18 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	rm -rf $(DEMO)
-	$(BIN)/bcsac synth $(DEMO)/logs --logs 6 --minutes 1 --format mcap --seed 0
+	$(BIN)/bcsac synth $(DEMO)/logs --logs 12 --minutes 1 --format mcap --seed 0 --hazard-rate 6 \
+		--set num_vehicles=6 --set num_days=2
 	$(BIN)/bcsac ingest $(DEMO)/logs --out $(DEMO)/ds --workers 2
 	$(BIN)/bcsac infer-actions $(DEMO)/ds --workers 2
 	$(BIN)/bcsac validate $(DEMO)/ds
 	$(BIN)/bcsac info $(DEMO)/ds
 	$(BIN)/bcsac simulate $(DEMO)/ds
 	$(BIN)/bcsac render $(DEMO)/ds $(FIRST_TRAIN) --policy idm --out $(DEMO)/scene.png
+	$(BIN)/bcsac difficulty label $(DEMO)/ds --planner idm
+	$(BIN)/bcsac difficulty train $(DEMO)/ds
+	$(BIN)/bcsac difficulty score $(DEMO)/ds
+	$(BIN)/bcsac bucket $(DEMO)/ds --top 10
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
@@ -43,6 +49,8 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ingest.py
 	$(BIN)/python benchmarks/inverse_dynamics.py
+	$(BIN)/python benchmarks/simulator.py
+	$(BIN)/python benchmarks/difficulty.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache .mypy_cache .ruff_cache
