@@ -1,8 +1,9 @@
-"""Configuration of the BC-SAC networks (and, later, of their training).
+"""Configuration of the BC-SAC networks and of their training.
 
 Frozen dataclasses with a docstring under every field, loadable with :func:`bcsac.config.load`
-from a TOML table: ``[network]`` for :class:`NetworkConfig`, whose ``encoder`` field may be a
-nested ``[network.encoder]`` table (a mapping there becomes an :class:`EncoderConfig`).
+from a TOML table: ``[train]`` for :class:`TrainConfig`, whose ``network`` field may be a nested
+``[train.network]`` table, itself with a nested ``[train.network.encoder]`` table (a mapping there
+becomes a :class:`NetworkConfig` / :class:`EncoderConfig`).
 """
 
 from __future__ import annotations
@@ -11,6 +12,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bcsac.config import from_mapping
+
+ALGOS = ("bc-sac", "sac", "bc")
+TRAIN_BUCKETS = ("all", "top1", "top10", "top50")
+ENGINES = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -72,3 +77,97 @@ class NetworkConfig:
             raise ValueError("log_std_min must be below log_std_max")
         if not 0.0 < self.demo_clip_eps < 1.0:
             raise ValueError(f"demo_clip_eps must be in (0, 1), not {self.demo_clip_eps}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run of ``bcsac train`` (SPEC section 7). Loadable from the ``[train]`` table
+    of a TOML file; every field can be set with ``--set name=value``."""
+
+    algo: str = "bc-sac"
+    """bc-sac (SAC plus the imitation step), sac (no imitation step) or bc (behaviour cloning over
+    the 217 discretised actions, from the demonstrations only)."""
+    train_on: str = "all"
+    """Training bucket of the dataset's train split: all, top1, top10 or top50 (needs
+    ``bcsac bucket`` for the top ones)."""
+    steps: int = 2000
+    """Learner gradient updates in total (RL and imitation updates both count; BC updates for
+    bc)."""
+    seed: int = 0
+    """Seeds the networks, the replay sampling, the workers and the policy's sampling."""
+    batch_size: int = 64
+    """RL and imitation batch size (the paper's 64)."""
+    bc_batch_size: int = 256
+    """BC batch size (the paper's 256)."""
+    actor_lr: float = 1e-4
+    """Actor learning rate for the RL objective."""
+    critic_lr: float = 1e-4
+    """Twin critic learning rate."""
+    il_lr: float = 5e-5
+    """Actor learning rate of the imitation step (bc-sac)."""
+    bc_lr: float = 1e-4
+    """BC learning rate."""
+    alpha_lr: float = 1e-4
+    """Learning rate of the entropy temperature when it is tuned."""
+    auto_alpha: bool = True
+    """Tune the entropy temperature towards ``target_entropy``; False keeps ``alpha`` fixed."""
+    alpha: float = 0.1
+    """Initial (or, with ``auto_alpha`` False, fixed) entropy temperature."""
+    target_entropy: float = -2.0
+    """Entropy target of the tuned temperature (minus the action dimension)."""
+    imitation_weight: float = 1.0
+    """lambda: weight of the imitation term -lambda * E_D[log pi(a|s)]."""
+    discount: float = 0.92
+    """Reward discount (the paper's 0.92)."""
+    tau: float = 0.005
+    """Polyak rate of the target critic: target <- (1 - tau) target + tau critic, per RL update."""
+    il_every: int = 8
+    """bc-sac: one imitation update after every this many RL updates."""
+    samples_per_insert: float = 8.0
+    """Replay sample-to-insert ratio the rate limiter holds (rollout buffer)."""
+    min_replay: int = 512
+    """Rollout transitions collected before the first RL update."""
+    replay_capacity: int = 50_000
+    """Rollout replay buffer size (transitions; about 7 kB each with the default observation)."""
+    demo_capacity: int = 50_000
+    """Demo replay buffer size; filled from the training bucket's logged segments."""
+    num_workers: int = 1
+    """Rollout workers (processes with engine local, Ray actors with engine ray; 0: in the
+    learner's process)."""
+    envs_per_worker: int = 16
+    """Segments each rollout worker steps together."""
+    rollout_steps: int = 8
+    """Simulator steps per worker per round (a round inserts num_workers * envs_per_worker *
+    rollout_steps transitions)."""
+    engine: str = "local"
+    """local (worker processes on this machine) or ray (the same workers as Ray actors)."""
+    checkpoint_every: int = 500
+    """Write a checkpoint every this many learner updates (and at the end)."""
+    log_every: int = 50
+    """Write a metrics.jsonl row and TensorBoard scalars every this many learner updates."""
+    device: str = "auto"
+    """Learner device: auto (CUDA when present), cpu or cuda. Workers run on the CPU."""
+    network: NetworkConfig = field(
+        default_factory=lambda: NetworkConfig(encoder=EncoderConfig(d_model=32, num_latents=8,
+                                                                    num_heads=2))
+    )
+    """The networks; the default encoder is small (d_model 32, 8 latents) so a laptop CPU trains
+    it."""
+
+    def __post_init__(self) -> None:
+        net: Any = self.network
+        if isinstance(net, dict):  # a nested TOML table
+            object.__setattr__(self, "network", from_mapping(NetworkConfig, net))
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {', '.join(ALGOS)}, not {self.algo!r}")
+        if self.train_on not in TRAIN_BUCKETS:
+            raise ValueError(f"train_on must be one of {', '.join(TRAIN_BUCKETS)}, "
+                             f"not {self.train_on!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be local or ray, not {self.engine!r}")
+        if min(self.steps, self.batch_size, self.bc_batch_size, self.il_every, self.envs_per_worker,
+               self.rollout_steps, self.checkpoint_every, self.log_every) < 1:
+            raise ValueError("steps, batch sizes, il_every, envs_per_worker, rollout_steps, "
+                             "checkpoint_every and log_every must be at least 1")
+        if self.num_workers < 0 or self.samples_per_insert <= 0 or not 0 < self.tau <= 1:
+            raise ValueError("num_workers >= 0, samples_per_insert > 0 and 0 < tau <= 1")
