@@ -1,0 +1,344 @@
+"""``bcsac evaluate``: a trained run's policy over the difficulty slices of a split (SPEC sections 6
+and 8), written to ``RUN/eval.json``.
+
+Every segment of the union of the requested slices is simulated once, in batches, under the run's
+policy (its deterministic mean action, or the BC arg-max) and judged as logged; each slice is then
+summarised from the per-segment results. The policy's env actions over every simulated step and
+the log's inferred expert actions are counted in fixed bins over the simulator's action bounds
+(the paper's action-distribution figure), with the share of policy actions at a bound.
+
+``eval.json``::
+
+    {"format": "bcsac-eval", "version": 1, "dataset", "split", "device",
+     "checkpoint_step", "checkpoint", "algo", "train_on", "seed", "segments",
+     "slices": {name: {"segments": n, "policy": {rates}, "log": {rates}}},
+     "actions": {"bins": {"steer_rad": [edges], "accel_mps2": [edges]},
+                 "bound_tolerance": 0.01,
+                 "policy": {"steps", "steer_rad": [counts], "accel_mps2": [counts],
+                            "at_bound": {"steer_rad", "accel_mps2", "any"}},
+                 "log": {... the same ...}}}
+
+``rates`` are ``failure_pct``, ``collision_pct``, ``offroad_pct``, ``near_miss_pct`` (percent of
+the slice's segments) and ``progress_ratio_mean`` (route progress over the expert's, a ratio);
+None for an empty slice.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+
+from bcsac.datasets.io import read_manifest, write_json_atomic
+from bcsac.sim.build import iter_scene_batches
+from bcsac.sim.config import SimConfig
+from bcsac.sim.env import action_bounds
+from bcsac.sim.metrics import EpisodeMetrics, summarize
+from bcsac.sim.observations import Observation
+from bcsac.sim.pipeline import check_device, cpu_threads
+from bcsac.sim.policies import Policy
+from bcsac.sim.rollout import concat_episodes, log_episode, run_episodes
+from bcsac.sim.scene import Scene
+from bcsac.sim.selection import BUCKETS_TABLE, bucket_members, split_segment_ids
+from bcsac.training.checkpoint import latest_checkpoint, load_policy, read_run, run_config
+
+__all__ = [
+    "ACTION_BINS",
+    "ACTION_NAMES",
+    "BOUND_TOLERANCE",
+    "EVAL_FILE",
+    "SLICES",
+    "ActionRecorder",
+    "ActionTally",
+    "evaluate",
+    "read_eval",
+    "slice_members",
+]
+
+log = logging.getLogger(__name__)
+
+EVAL_FORMAT = "bcsac-eval"
+EVAL_VERSION = 1
+EVAL_FILE = "eval.json"
+SLICES = ("top1", "top10", "top50", "all")
+"""The paper's test slices, hardest first (``all``: every segment of the split)."""
+ACTION_NAMES = ("steer_rad", "accel_mps2")
+ACTION_BINS = (31, 25)
+"""Histogram bins over [-max_steer_rad, max_steer_rad] and [min_accel_mps2, max_accel_mps2]."""
+BOUND_TOLERANCE = 0.01
+"""An action is at a bound when within this fraction of its axis' range of it."""
+RATE_KEYS = ("failure_pct", "collision_pct", "offroad_pct", "near_miss_pct",
+             "progress_ratio_mean")
+ProgressFn = Callable[[int, int], None]
+
+
+# ----------------------------------------------------------------------------- actions
+
+
+class ActionRecorder:
+    """A :class:`~bcsac.sim.policies.Policy` that drives with ``policy`` and keeps the (B, 2) env
+    actions its ``act`` returns, one tensor per step."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy = policy
+        self.steps: list[torch.Tensor] = []
+
+    @property
+    def name(self) -> str:
+        return self.policy.name
+
+    @property
+    def needs_observation(self) -> bool:
+        return self.policy.needs_observation
+
+    def act(self, scene: Scene, t: int, ego: torch.Tensor, obs: Observation | None) -> torch.Tensor:
+        """The wrapped policy's (B, 2) actions, recorded."""
+        action = self.policy.act(scene, t, ego, obs)
+        self.steps.append(action.detach())
+        return action
+
+    def take(self) -> torch.Tensor:
+        """(T * B, 2) every recorded action (step-major), and forget them."""
+        out = torch.stack(self.steps).reshape(-1, 2) if self.steps else torch.zeros(0, 2)
+        self.steps = []
+        return out
+
+
+@dataclass
+class ActionTally:
+    """Counts of env actions (N, 2) = (steer_rad, accel_mps2) in :data:`ACTION_BINS` bins over the
+    bounds of ``cfg``, after clipping to those bounds as the simulator does."""
+
+    cfg: SimConfig = field(default_factory=SimConfig)
+    steps: int = 0
+    counts: tuple[torch.Tensor, ...] = field(
+        default_factory=lambda: tuple(torch.zeros(n, dtype=torch.int64) for n in ACTION_BINS)
+    )
+    at_bound: torch.Tensor = field(default_factory=lambda: torch.zeros(3, dtype=torch.int64))
+    """Actions at a bound: steer, accel, either."""
+
+    def add(self, actions: torch.Tensor) -> None:
+        """Count (N, 2) env actions (any device)."""
+        lo, hi = action_bounds(self.cfg, actions)
+        a = torch.maximum(torch.minimum(actions, hi), lo)
+        span = hi - lo
+        at = ((a - lo) <= BOUND_TOLERANCE * span) | ((hi - a) <= BOUND_TOLERANCE * span)  # (N, 2)
+        bound = torch.cat([at.sum(0), at.any(-1).sum()[None]]).cpu()
+        bins = torch.tensor(ACTION_BINS, device=a.device)
+        index = torch.minimum(((a - lo) / span * bins).floor().long(), bins - 1)  # (N, 2)
+        self.counts = tuple(
+            c + torch.bincount(index[:, i], minlength=int(bins[i])).cpu()
+            for i, c in enumerate(self.counts)
+        )
+        self.at_bound = self.at_bound + bound
+        self.steps += int(actions.shape[0])
+
+    def edges(self) -> dict[str, list[float]]:
+        """Bin edges per axis: ``n + 1`` values from the lower to the upper bound."""
+        lo, hi = action_bounds(self.cfg, torch.zeros(0, dtype=torch.float64))
+        return {
+            name: np.linspace(float(lo[i]), float(hi[i]), n + 1).tolist()
+            for i, (name, n) in enumerate(zip(ACTION_NAMES, ACTION_BINS, strict=True))
+        }
+
+    def record(self) -> dict[str, Any]:
+        """The counts and the at-bound shares (None without steps), for ``eval.json``."""
+        share = (self.at_bound.double() / self.steps).tolist() if self.steps else [None] * 3
+        return {
+            "steps": self.steps,
+            **{name: c.tolist() for name, c in zip(ACTION_NAMES, self.counts, strict=True)},
+            "at_bound": dict(zip((*ACTION_NAMES, "any"), share, strict=True)),
+        }
+
+
+# ----------------------------------------------------------------------------- slices
+
+
+def _bucket_names(ds: Path) -> set[str]:
+    """Every bucket name in the dataset's ``buckets`` table (both splits)."""
+    entry = read_manifest(ds)["tables"][BUCKETS_TABLE]
+    tables = [pq.read_table(ds / f["path"], columns=["bucket"]) for f in entry["files"]]
+    return {b for t in tables for b in pc.unique(t["bucket"]).to_pylist()}
+
+
+def slice_members(ds: Path | str, split: str, slices: Sequence[str]) -> dict[str, list[str]]:
+    """Sorted segment ids of each slice: ``all`` = the whole split, a bucket name (``top10``)
+    = :func:`~bcsac.sim.selection.bucket_members` (``[]`` when no segment of ``split`` is in
+    it). ValueError for a dataset without buckets (run ``bcsac bucket``) or an unknown bucket."""
+    ds = Path(ds)
+    names = list(dict.fromkeys(slices))
+    if not names:
+        raise ValueError("evaluate needs at least one slice (all, top1, top10, top50, ...)")
+    buckets = [n for n in names if n != "all"]
+    if buckets and BUCKETS_TABLE not in read_manifest(ds).get("tables", {}):
+        raise ValueError(
+            f"slices {', '.join(buckets)} need difficulty buckets and {ds} has none: run "
+            f"`bcsac bucket {ds}` first (after bcsac difficulty score), or evaluate on all only"
+        )
+    known = _bucket_names(ds) if buckets else set()
+    unknown = [b for b in buckets if b not in known]
+    if unknown:
+        raise ValueError(f"{ds} has no bucket {', '.join(map(repr, unknown))} "
+                         f"(buckets: {', '.join(sorted(known)) or 'none'})")
+    everything = split_segment_ids(ds, split)
+    out = {}
+    for name in names:
+        if name == "all":
+            out[name] = everything
+        else:
+            try:
+                out[name] = bucket_members(ds, split, name)
+            except ValueError:  # the bucket exists, but none of this split's segments is in it
+                log.warning("no %s segment of %s is in bucket %s", split, ds, name)
+                out[name] = []
+    return out
+
+
+def _take(metrics: EpisodeMetrics, index: torch.Tensor) -> EpisodeMetrics:
+    """The segments ``index`` (S,) of per-segment metrics."""
+    return EpisodeMetrics(**{f.name: getattr(metrics, f.name)[index] for f in fields(metrics)})
+
+
+def _rates(metrics: EpisodeMetrics) -> dict[str, float | None]:
+    """:func:`~bcsac.sim.metrics.summarize` rates, None where NaN (no segments)."""
+    summary = summarize(metrics)
+    return {k: None if math.isnan(summary[k]) else summary[k] for k in RATE_KEYS}
+
+
+def summarize_slices(
+    union: list[str],
+    members: dict[str, list[str]],
+    policy: EpisodeMetrics,
+    logged: EpisodeMetrics,
+) -> dict[str, Any]:
+    """Per slice ``{"segments", "policy": rates, "log": rates}`` from per-segment metrics of the
+    sorted ``union`` ids (each field (U,), on the CPU)."""
+    ids = np.asarray(union, dtype=str)
+    out = {}
+    for name, seg in members.items():
+        index = torch.from_numpy(np.searchsorted(ids, np.asarray(seg, dtype=str)).astype(np.int64))
+        out[name] = {
+            "segments": len(seg),
+            "policy": _rates(_take(policy, index)),
+            "log": _rates(_take(logged, index)),
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+
+@dataclass
+class _Episodes:
+    """What the batches gave: per-segment metrics (per batch) and the action tallies."""
+
+    cfg: SimConfig
+    policy: list[EpisodeMetrics] = field(default_factory=list)
+    logged: list[EpisodeMetrics] = field(default_factory=list)
+    policy_actions: ActionTally = field(init=False)
+    log_actions: ActionTally = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.policy_actions, self.log_actions = ActionTally(self.cfg), ActionTally(self.cfg)
+
+    def add(self, scene: Scene, policy: Policy) -> None:
+        """Simulate one scene batch under ``policy`` and as logged."""
+        recorder = ActionRecorder(policy)
+        self.policy.append(run_episodes(scene, recorder, self.cfg).episode)
+        self.policy_actions.add(recorder.take())
+        self.logged.append(log_episode(scene, self.cfg))
+        self.log_actions.add(scene.expert_actions[scene.has_actions].reshape(-1, 2))
+
+    def per_segment(self, parts: list[EpisodeMetrics]) -> EpisodeMetrics:
+        """(U,) metrics of every simulated segment, on the CPU (empty when none)."""
+        if not parts:
+            empty = torch.zeros(0, dtype=torch.bool)
+            return EpisodeMetrics(empty, empty, empty, empty, torch.zeros(0, dtype=torch.int64),
+                                  torch.zeros(0))
+        done = concat_episodes(parts)
+        return EpisodeMetrics(**{f.name: getattr(done, f.name).cpu() for f in fields(done)})
+
+
+def _simulate(
+    ds: Path, split: str, union: list[str], policy: Policy, device: str, batch_size: int,
+    on_progress: ProgressFn | None,
+) -> _Episodes:
+    """Every segment of ``union`` once, in batches of ``batch_size``."""
+    episodes = _Episodes(SimConfig())
+    if not union:
+        return episodes
+    done = 0
+    batches = iter_scene_batches(ds, split, batch_size, union, episodes.cfg, device=device)
+    for scene in batches:
+        episodes.add(scene, policy)
+        done += scene.batch_size
+        if on_progress is not None:
+            on_progress(done, len(union))
+    return episodes
+
+
+def evaluate(
+    run: Path | str,
+    on: Sequence[str] = SLICES,
+    split: str = "test",
+    ds: Path | str | None = None,
+    device: str = "cpu",
+    batch_size: int = 256,
+    on_progress: ProgressFn | None = None,
+) -> dict[str, Any]:
+    """Evaluate the latest checkpoint of ``run`` on the slices ``on`` of ``split`` of ``ds``
+    (default: the run's dataset), write ``RUN/eval.json`` (module docstring) and return it.
+
+    ``on_progress(done_segments, total_segments)`` is called after each batch."""
+    run = Path(run)
+    info = read_run(run)
+    cfg = run_config(info)
+    ds = Path(ds if ds is not None else info["dataset"])
+    if not ds.exists():
+        raise FileNotFoundError(f"dataset {ds} does not exist")
+    if batch_size < 1:
+        raise ValueError(f"batch size must be at least 1, not {batch_size}")
+    device = check_device(device)
+    members = slice_members(ds, split, on)
+    union = sorted({s for seg in members.values() for s in seg})
+    checkpoint = latest_checkpoint(run)
+    if checkpoint is None:
+        raise FileNotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
+    with cpu_threads(device):
+        policy = load_policy(run, device, checkpoint=checkpoint)
+        episodes = _simulate(ds, split, union, policy, device, batch_size, on_progress)
+    slices = summarize_slices(union, members, episodes.per_segment(episodes.policy),
+                              episodes.per_segment(episodes.logged))
+    result = {
+        "format": EVAL_FORMAT, "version": EVAL_VERSION, "dataset": str(ds), "split": split,
+        "device": device, "checkpoint_step": int(checkpoint.stem.split("-")[-1]),
+        "checkpoint": checkpoint.relative_to(run).as_posix(), "algo": cfg.algo,
+        "train_on": cfg.train_on, "seed": cfg.seed, "segments": len(union), "slices": slices,
+        "actions": {"bins": episodes.policy_actions.edges(), "bound_tolerance": BOUND_TOLERANCE,
+                    "policy": episodes.policy_actions.record(),
+                    "log": episodes.log_actions.record()},
+    }
+    write_json_atomic(run / EVAL_FILE, result)
+    log.info("evaluated %s on %d %s segments of %s", run, len(union), split, ds)
+    return result
+
+
+def read_eval(run: Path | str) -> dict[str, Any]:
+    """``RUN/eval.json``; FileNotFoundError (``run bcsac evaluate RUN``) when absent."""
+    path = Path(run) / EVAL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{run} was never evaluated (no {EVAL_FILE}): run bcsac evaluate "
+                                f"{run}")
+    data = json.loads(path.read_text())
+    if data.get("format") != EVAL_FORMAT or int(data.get("version", 0)) > EVAL_VERSION:
+        raise ValueError(f"{path} is not an evaluation this bcsac reads")
+    return dict(data)

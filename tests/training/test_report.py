@@ -1,0 +1,104 @@
+"""``report``: evaluated runs grouped by (algo, train_on) over seeds into the SPEC section 8 table,
+its figures and report.json."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bcsac.sim.pipeline import cpu_threads
+from bcsac.training.evaluate import SLICES, evaluate, read_eval
+from bcsac.training.report import REPORT_FILES, cell, report, stat
+from tests.training.test_evaluate import add_buckets, make_run
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+HEADER = "| method | train | Top1 | Top10 | Top50 | All | progress All |"
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    with cpu_threads("cpu", 1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def runs(sim_ds: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Evaluated runs: bc-sac seeds 0 and 1, sac seed 0 (untrained networks)."""
+    root = tmp_path_factory.mktemp("report")
+    shutil.copytree(sim_ds, root / "DS")
+    ds = add_buckets(root / "DS")
+    made = [make_run(root / name, ds, algo, seed)
+            for name, algo, seed in (("bcsac-0", "bc-sac", 0), ("bcsac-1", "bc-sac", 1),
+                                     ("sac-0", "sac", 0))]
+    with cpu_threads("cpu", 1):
+        for run in made:
+            evaluate(run, batch_size=2)
+    return made
+
+
+@pytest.fixture(scope="module")
+def reported(runs: list[Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("report-out") / "out"
+    return out, report(runs, out)
+
+
+def test_mean_and_std_over_seeds_are_numpys(runs: list[Path], reported: tuple[Path, dict]) -> None:
+    _, result = reported
+    rows = {(r["algo"], r["train_on"]): r for r in result["rows"]}
+    assert list(rows) == [("sac", "all"), ("bc-sac", "all")]  # SPEC section 8 order
+    bcsac = rows[("bc-sac", "all")]
+    assert bcsac["seeds"] == [0, 1] and bcsac["runs"] == [str(runs[0]), str(runs[1])]
+    evals = [read_eval(r) for r in runs[:2]]
+    for name in ("top50", "all"):
+        values = np.array([e["slices"][name]["policy"]["failure_pct"] for e in evals])
+        assert bcsac["failure_pct"][name]["mean"] == pytest.approx(values.mean())
+        assert bcsac["failure_pct"][name]["std"] == pytest.approx(values.std(ddof=1))
+    progress = 100.0 * np.array([e["slices"]["all"]["policy"]["progress_ratio_mean"]
+                                 for e in evals])
+    assert progress[0] != progress[1]  # different seeds, different policies
+    assert bcsac["progress_pct_all"]["mean"] == pytest.approx(progress.mean())
+    assert bcsac["progress_pct_all"]["std"] == pytest.approx(progress.std(ddof=1))
+    assert bcsac["failure_pct"]["top1"] == {"mean": None, "std": None, "n": 0,
+                                            "values": [None, None]}  # no test segment in top1
+    sac = rows[("sac", "all")]
+    assert sac["seeds"] == [0] and sac["progress_pct_all"]["std"] == 0.0
+    steps = sum(e["actions"]["policy"]["steps"] for e in evals)
+    assert sum(bcsac["actions"]["policy"]["steer_rad"]) == steps
+
+
+def test_files(reported: tuple[Path, dict]) -> None:
+    out, result = reported
+    assert all((out / f).is_file() for f in REPORT_FILES)
+    for png in ("failure_vs_difficulty.png", "actions.png"):
+        assert (out / png).read_bytes()[:8] == PNG_MAGIC
+    assert json.loads((out / "report.json").read_text()) == result
+    assert result["slices"] == list(SLICES)
+    md = (out / "results.md").read_text()
+    assert HEADER in md
+    sac, bcsac = result["rows"]
+    all_cell = cell(bcsac["failure_pct"]["all"])
+    assert f"| BC-SAC | All | – | – | {cell(bcsac['failure_pct']['top50'])} | {all_cell} |" in md
+    assert f"| {sac['progress_pct_all']['mean']:.2f} ± – |" in md  # one seed
+    assert "- BC-SAC / All: 2 seed(s) (0, 1):" in md
+
+
+def test_stat_and_cells() -> None:
+    s = stat([3.0, 4.0, None, 5.0])
+    assert s["mean"] == 4.0 and s["std"] == 1.0 and s["n"] == 3
+    assert cell(s) == "4.00 ± 1.00" and cell(stat([2.5])) == "2.50 ± –" and cell(stat([])) == "–"
+    assert cell(stat([0.25, 0.75]), 100.0) == "50.00 ± 35.36"
+
+
+def test_unevaluated_run(sim_ds: Path, runs: list[Path], tmp_path: Path) -> None:
+    fresh = make_run(tmp_path / "fresh", sim_ds)
+    with pytest.raises(FileNotFoundError, match=f"run bcsac evaluate {fresh}"):
+        report([runs[0], fresh], tmp_path / "out")
+    with pytest.raises(ValueError, match="twice"):
+        report([runs[0], runs[0]], tmp_path / "out")
+    with pytest.raises(ValueError, match="at least one"):
+        report([], tmp_path / "out")
