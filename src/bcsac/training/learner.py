@@ -1,0 +1,166 @@
+"""The learner: gradient updates of BC-SAC, SAC and BC (SPEC section 7).
+
+- **RL update** (bc-sac, sac), on a batch of the rollout replay: the twin critic on the soft
+  Bellman target (target critic, -alpha log pi), then the actor on E[alpha log pi - min Q], then
+  the entropy temperature (when tuned), then the Polyak step of the target critic.
+- **Imitation update** (bc-sac), on a batch of the demo replay: the actor on
+  -lambda E_D[log pi(a|s)], with its own optimiser and learning rate (``il_lr``). One imitation
+  update follows every ``il_every`` RL updates (the paper's 8), so the two alternate
+  RL x 8, IL, RL x 8, IL, ...
+- **BC update** (bc), on a batch of the demo replay: cross-entropy of the BC network's 217 logits
+  against the grid class of the logged action.
+
+:class:`Learner` holds the networks, optimisers and counters; ``next_kind()`` says which update
+comes next. Everything is seeded from ``TrainConfig.seed``.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+
+from bcsac.sim.config import ObservationConfig, SimConfig
+from bcsac.training.actions import to_env
+from bcsac.training.config import TrainConfig
+from bcsac.training.losses import (
+    alpha_loss,
+    bc_loss,
+    imitation_loss,
+    sac_actor_step_loss,
+    sac_critic_step_loss,
+)
+from bcsac.training.networks import Actor, BCNet, TwinCritic, polyak_update
+from bcsac.training.transitions import Transitions
+
+__all__ = ["Learner", "UPDATE_KINDS"]
+
+UPDATE_KINDS = ("rl", "il", "bc")
+
+
+def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
+class Learner:
+    """Networks, optimisers and update counters of one run, on ``device``."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        obs_cfg: ObservationConfig | None = None,
+        device: torch.device | str = "cpu",
+        sim_cfg: SimConfig | None = None,
+    ) -> None:
+        self.cfg, self.device = cfg, torch.device(device)
+        self.sim_cfg = sim_cfg or SimConfig()
+        torch.manual_seed(cfg.seed)
+        self.counts = {kind: 0 for kind in UPDATE_KINDS}
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
+        if cfg.algo == "bc":
+            self.policy: Actor | BCNet = BCNet(obs_cfg, cfg.network).to(self.device)
+            self.optimizers = {"bc": torch.optim.Adam(self.policy.parameters(), lr=cfg.bc_lr)}
+            return
+        self.policy = self.actor = Actor(obs_cfg, cfg.network).to(self.device)
+        self.critic = TwinCritic(obs_cfg, cfg.network).to(self.device)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(float(cfg.alpha), device=self.device).log()
+        self.log_alpha.requires_grad_(cfg.auto_alpha)
+        self.optimizers = {
+            "actor": torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr),
+            "critic": torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr),
+            "il": torch.optim.Adam(self.actor.parameters(), lr=cfg.il_lr),
+            "alpha": torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr),
+        }
+
+    @property
+    def updates(self) -> int:
+        """Gradient updates done, of every kind."""
+        return sum(self.counts.values())
+
+    def next_kind(self) -> str:
+        """``rl``, ``il`` or ``bc``: the update the schedule asks for next."""
+        if self.cfg.algo == "bc":
+            return "bc"
+        if self.cfg.algo == "bc-sac" and self.counts["il"] < self.counts["rl"] // self.cfg.il_every:
+            return "il"
+        return "rl"
+
+    def rl_update(self, batch: Transitions) -> dict[str, float]:
+        """One SAC update on a rollout batch -> losses and statistics."""
+        batch = batch.to(self.device)
+        alpha = self.log_alpha.detach().exp()
+        critic_loss, y = sac_critic_step_loss(self.actor, self.critic, self.target_critic, batch,
+                                              alpha, self.cfg.discount, self.generator)
+        _step(self.optimizers["critic"], critic_loss)
+        actor_loss, log_prob = sac_actor_step_loss(self.actor, self.critic, batch, alpha,
+                                                   self.generator)
+        _step(self.optimizers["actor"], actor_loss)
+        out = {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
+               "q_target_mean": float(y.mean()), "entropy": float(-log_prob.mean()),
+               "alpha": float(alpha)}
+        if self.cfg.auto_alpha:
+            loss = alpha_loss(self.log_alpha, log_prob, self.cfg.target_entropy)
+            _step(self.optimizers["alpha"], loss)
+            out["alpha_loss"] = loss.item()
+        polyak_update(self.target_critic, self.critic, self.cfg.tau)
+        self.counts["rl"] += 1
+        return out
+
+    def il_update(self, batch: Transitions) -> dict[str, float]:
+        """One imitation update of the actor on a demo batch."""
+        batch = batch.to(self.device)
+        log_prob = self.actor.log_prob(batch.obs, batch.action)
+        loss = imitation_loss(log_prob, self.cfg.imitation_weight)
+        _step(self.optimizers["il"], loss)
+        self.counts["il"] += 1
+        return {"il_loss": loss.item(), "demo_log_prob": log_prob.mean().item()}
+
+    def bc_update(self, batch: Transitions) -> dict[str, float]:
+        """One cross-entropy update of the BC network on a demo batch."""
+        assert isinstance(self.policy, BCNet)
+        batch = batch.to(self.device)
+        logits = self.policy(batch.obs)
+        target = self.policy.grid.index_of(to_env(batch.action, self.sim_cfg))
+        loss = bc_loss(logits, target)
+        _step(self.optimizers["bc"], loss)
+        self.counts["bc"] += 1
+        accuracy = (logits.argmax(dim=-1) == target).float().mean()
+        return {"bc_loss": loss.item(), "bc_accuracy": accuracy.item()}
+
+    def update(self, kind: str, batch: Transitions) -> dict[str, float]:
+        """The update ``kind`` (from :meth:`next_kind`) on ``batch``."""
+        return {"rl": self.rl_update, "il": self.il_update, "bc": self.bc_update}[kind](batch)
+
+    def policy_state(self) -> dict[str, torch.Tensor]:
+        """The policy network's weights on the CPU (what the rollout workers load)."""
+        return {k: v.detach().cpu().clone() for k, v in self.policy.state_dict().items()}
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        if self.cfg.algo == "bc":
+            return {"policy": self.policy}
+        return {"policy": self.actor, "critic": self.critic, "target_critic": self.target_critic}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs: weights, optimisers, temperature, counters, RNG."""
+        state: dict[str, Any] = {name: m.state_dict() for name, m in self._modules().items()}
+        state["optimizers"] = {k: o.state_dict() for k, o in self.optimizers.items()}
+        state["counts"] = dict(self.counts)
+        state["generator"] = self.generator.get_state()
+        if self.cfg.algo != "bc":
+            state["log_alpha"] = self.log_alpha.detach().clone()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name, module in self._modules().items():
+            module.load_state_dict(state[name])
+        for key, opt in self.optimizers.items():
+            opt.load_state_dict(state["optimizers"][key])
+        self.counts = {k: int(v) for k, v in state["counts"].items()}
+        self.generator.set_state(state["generator"].cpu())
+        if self.cfg.algo != "bc":
+            with torch.no_grad():
+                self.log_alpha.copy_(state["log_alpha"])

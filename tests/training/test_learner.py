@@ -1,0 +1,111 @@
+"""The learner's schedule (8 RL : 1 IL, counted), its updates and its resumable state."""
+
+from __future__ import annotations
+
+import io
+
+import torch
+
+from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
+from bcsac.training.learner import Learner
+from bcsac.training.transitions import Transitions
+from tests.training.test_encoder import OBS_CFG, random_obs
+
+TINY = NetworkConfig(hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2,
+                                                                num_heads=1))
+
+
+def batch(n: int, seed: int) -> Transitions:
+    gen = torch.Generator().manual_seed(seed)
+    return Transitions(
+        obs=random_obs(n, seed),
+        action=torch.rand(n, 2, generator=gen) * 1.8 - 0.9,
+        reward=-torch.rand(n, generator=gen),
+        next_obs=random_obs(n, seed + 1),
+        terminal=torch.zeros(n, dtype=torch.bool),
+    )
+
+
+def learner(algo: str, **kw: object) -> Learner:
+    return Learner(TrainConfig(algo=algo, network=TINY, **kw), OBS_CFG)  # type: ignore[arg-type]
+
+
+def test_one_imitation_update_after_every_eight_rl_updates() -> None:
+    lr = learner("bc-sac")
+    kinds = []
+    for i in range(90):
+        kind = lr.next_kind()
+        kinds.append(kind)
+        lr.update(kind, batch(4, i))
+    assert kinds[:18] == ["rl"] * 8 + ["il"] + ["rl"] * 8 + ["il"]
+    assert lr.counts == {"rl": 80, "il": 10, "bc": 0}
+    assert all(k == "il" for i, k in enumerate(kinds) if i % 9 == 8)
+
+
+def test_sac_never_imitates_and_bc_only_clones() -> None:
+    sac, bc = learner("sac"), learner("bc")
+    for i in range(10):
+        sac.update(sac.next_kind(), batch(4, i))
+        bc.update(bc.next_kind(), batch(4, i))
+    assert sac.counts == {"rl": 10, "il": 0, "bc": 0}
+    assert bc.counts == {"rl": 0, "il": 0, "bc": 10}
+
+
+def test_updates_change_what_they_should() -> None:
+    lr = learner("bc-sac")
+    critic0 = [p.clone() for p in lr.critic.parameters()]
+    target0 = [p.clone() for p in lr.target_critic.parameters()]
+    actor0 = [p.clone() for p in lr.actor.parameters()]
+    alpha0 = float(lr.log_alpha.detach())
+    out = lr.rl_update(batch(8, 0))
+    assert {"critic_loss", "actor_loss", "alpha", "alpha_loss", "entropy"} <= set(out)
+    assert all(not torch.equal(a, b) for a, b in zip(critic0, lr.critic.parameters(),
+                                                     strict=True) if a.numel() > 1)
+    moved = [(b - a).abs().max() for a, b in zip(target0, lr.target_critic.parameters(),
+                                                  strict=True)]
+    assert max(moved) > 0  # Polyak step
+    assert float(lr.log_alpha.detach()) != alpha0
+    critic1 = [p.clone() for p in lr.critic.parameters()]
+    lr.il_update(batch(8, 1))
+    assert all(torch.equal(a, b) for a, b in zip(critic1, lr.critic.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(actor0, lr.actor.parameters(), strict=True))
+
+
+def test_fixed_alpha_stays_fixed() -> None:
+    lr = learner("sac", auto_alpha=False, alpha=0.3)
+    out = lr.rl_update(batch(8, 0))
+    assert "alpha_loss" not in out and abs(float(lr.log_alpha.exp()) - 0.3) < 1e-6
+
+
+def test_imitation_raises_the_demo_log_likelihood() -> None:
+    lr = learner("bc-sac", il_lr=1e-2)
+    demo = batch(16, 5)
+    before = float(lr.actor.log_prob(demo.obs, demo.action).mean())
+    for _ in range(30):
+        lr.il_update(demo)
+    assert float(lr.actor.log_prob(demo.obs, demo.action).mean()) > before + 0.5
+
+
+def test_bc_learns_the_grid_class() -> None:
+    lr = learner("bc", bc_lr=1e-2)
+    demo = batch(16, 7)
+    first = lr.bc_update(demo)["bc_loss"]
+    for _ in range(40):
+        last = lr.bc_update(demo)
+    assert last["bc_loss"] < 0.5 * first and last["bc_accuracy"] > 0.5
+
+
+def test_state_dict_resumes_exactly() -> None:
+    a = learner("bc-sac")
+    for i in range(10):
+        a.update(a.next_kind(), batch(4, i))
+    b = learner("bc-sac", seed=99)
+    buf = io.BytesIO()  # as a checkpoint file holds it (no tensor shared with ``a``)
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    assert b.counts == a.counts
+    for i in range(10, 20):
+        kind = a.next_kind()
+        assert b.next_kind() == kind
+        assert a.update(kind, batch(4, i)) == b.update(kind, batch(4, i))
