@@ -825,3 +825,163 @@ def _print_buckets(rows: list[dict[str, Any]], ds: Path) -> None:
             _fmt(r.get("rate_vs_all")),
         )
     out_console.print(table)
+
+
+# ----------------------------------------------------------------------------- train / evaluate
+
+
+def _train_config_cls() -> type:
+    from bcsac.training.config import TrainConfig
+
+    return TrainConfig
+
+
+TrainConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="TOML file; its \\[train] table (and \\[train.network]) sets "
+                                  "config fields."),
+]
+
+
+def _train_progress(progress: Progress, task: Any) -> Callable[[int, int, dict[str, float]], None]:
+    keys = (("critic_loss", "critic"), ("actor_loss", "actor"), ("il_loss", "il"),
+            ("bc_loss", "bc"), ("alpha", "alpha"), ("rollout_failure_pct", "fail%"),
+            ("time/updates_per_s", "upd/s"), ("time/env_steps_per_s", "env/s"))
+
+    def on_progress(done: int, total: int, row: dict[str, float]) -> None:
+        shown = "  ".join(f"{label} {row[k]:.3g}" for k, label in keys
+                          if row.get(k) is not None)
+        progress.update(task, completed=done, total=total, info=shown)
+
+    return on_progress
+
+
+@app.command("train", epilog=_fields_epilog(_train_config_cls()))
+def train_cmd(
+    ds: Annotated[Path, typer.Argument(help="A dataset with actions (and buckets for --train-on "
+                                            "top*).")],
+    out: Annotated[Path, typer.Option("--out", help="Run folder to create (or --resume).")],
+    algo: Annotated[str, typer.Option("--algo", help="bc-sac, sac or bc.")] = "bc-sac",
+    train_on: Annotated[str, typer.Option("--train-on", help="all, top1, top10 or top50.")] = "all",
+    steps: Annotated[int, typer.Option("--steps", min=1, help="Learner updates.")] = 2000,
+    seed: Annotated[int, typer.Option("--seed", help="One seed, one run.")] = 0,
+    engine: Annotated[str, typer.Option("--engine", help="local (worker processes) or ray.")] = (
+        "local"),
+    workers: Annotated[int, typer.Option("--workers", min=0, help="Rollout workers (0: in the "
+                                                                  "learner's process).")] = 1,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its "
+                                                          "latest checkpoint.")] = False,
+    cfg_file: TrainConfigOpt = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Train a driving policy: BC-SAC (SAC + imitation), SAC or BC, on a difficulty bucket.
+
+    Rollout workers drive the current policy in the simulator on the training bucket; demo
+    workers replay the logged segments with their inferred actions; the learner samples both
+    replays (sample-to-insert ratio 8; one imitation update per 8 RL updates). Writes
+    checkpoints, metrics.jsonl and TensorBoard events (OUT/tb) into --out.
+
+    Example:  bcsac train ds/ --algo bc-sac --train-on top10 --steps 5000 --seed 1 --out runs/a
+    """
+    from bcsac.training.trainer import train
+
+    flags = [f"algo={algo}", f"train_on={train_on}", f"steps={steps}", f"seed={seed}",
+             f"engine={engine}", f"num_workers={workers}", f"device={device}"]
+    cfg = _config(_train_config_cls(), cfg_file, "train", flags + (overrides or []))
+    progress = Progress(*_progress().columns, TextColumn("{task.fields[info]}"), console=console)
+    with progress:
+        task = progress.add_task(f"train {cfg.algo}", total=cfg.steps, info="")
+        try:
+            info = train(ds, cfg, out, resume=resume,
+                         on_progress=_train_progress(progress, task))
+        except (FileExistsError, FileNotFoundError, ValueError, KeyError) as exc:
+            raise _fail(str(exc)) from exc
+    _print_json_or(as_json, info, lambda: _print_train_summary(info, out))
+
+
+def _print_train_summary(info: dict[str, Any], out: Path) -> None:
+    table = Table(title=f"bcsac train -> {out}", box=box.SIMPLE_HEAD)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    cfg = info.get("config", {})
+    for key in ("algo", "train_on", "seed"):
+        table.add_row(key, str(cfg.get(key)))
+    table.add_row("updates", str(info.get("step")))
+    for key, value in (info.get("final") or {}).items():
+        if key != "step" and value is not None:
+            table.add_row(key, _fmt(float(value)))
+    out_console.print(table)
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    run: Annotated[Path, typer.Argument(help="A run folder made by bcsac train.")],
+    on: Annotated[str, typer.Option("--on", help="Test slices, comma-separated.")] = (
+        "top1,top10,top50,all"),
+    split: Annotated[str, typer.Option("--split", help="test or train.")] = "test",
+    ds: Annotated[Path | None, typer.Option("--ds", help="Evaluate on another dataset (default: "
+                                                         "the run's).")] = None,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    as_json: JsonOpt = False,
+) -> None:
+    """Drive a trained policy over the test slices: failure, collision, off-road, progress.
+
+    Writes RUN/eval.json (also the policy's and the log's action histograms for bcsac report).
+
+    Example:  bcsac evaluate runs/a --on top1,top10,all --json
+    """
+    from bcsac.sim.pipeline import check_device
+    from bcsac.training.evaluate import evaluate
+
+    slices = tuple(s.strip() for s in on.split(",") if s.strip())
+    try:
+        dev = check_device(device)
+        result = _run_with_progress("evaluate", lambda on_progress: evaluate(
+            run, on=slices, split=split, ds=ds, device=dev, on_progress=on_progress))
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        raise _fail(str(exc)) from exc
+    _print_json_or(as_json, result, lambda: _print_eval(result, run))
+
+
+def _print_eval(result: dict[str, Any], run: Path) -> None:
+    table = Table(title=f"bcsac evaluate {run} ({result.get('split')})", box=box.SIMPLE_HEAD)
+    table.add_column("slice")
+    table.add_column("who")
+    for _, label in _SUMMARY_COLUMNS:
+        table.add_column(label, justify="right")
+    table.add_column("segments", justify="right")
+    for name, block in result.get("slices", {}).items():
+        for who in ("policy", "log"):
+            s = block.get(who) or {}
+            cells = [_fmt(s.get(k)) for k, _ in _SUMMARY_COLUMNS]
+            table.add_row(name, who, *cells, str(block.get("segments", "")))
+    out_console.print(table)
+
+
+@app.command("report")
+def report_cmd(
+    runs: Annotated[list[Path], typer.Argument(help="Evaluated run folders (seeds of one method "
+                                                    "are averaged).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for results.md and the plots.")] = (
+        Path("report")),
+    as_json: JsonOpt = False,
+) -> None:
+    """The paper's table from evaluated runs: methods x training bucket x test slice.
+
+    Writes OUT/results.md (mean ± std over seeds), OUT/failure_vs_difficulty.png,
+    OUT/actions.png (policies' actions against the logs') and OUT/report.json.
+
+    Example:  bcsac report runs/* --out report/
+    """
+    from bcsac.training.report import report
+
+    try:
+        result = report(runs, out)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        raise _fail(str(exc)) from exc
+    if as_json:
+        out_console.print_json(json.dumps(result, default=str))
+        return
+    out_console.print((out / "results.md").read_text())

@@ -1,0 +1,113 @@
+"""``bcsac.training.trainer.train``: tiny-budget smoke runs of every algorithm, same-seed
+determinism, the counted sample-to-insert ratio and 8:1 alternation, and kill + resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from bcsac.cli import app
+from bcsac.training.checkpoint import latest_checkpoint, load_checkpoint, load_policy, read_run
+from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
+from bcsac.training.metrics import read_metrics
+from bcsac.training.trainer import train
+
+TINY_NET = NetworkConfig(hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2,
+                                                                    num_heads=1))
+SMOKE = TrainConfig(
+    steps=36, batch_size=16, bc_batch_size=32, min_replay=48, replay_capacity=4000,
+    demo_capacity=4000, num_workers=0, envs_per_worker=4, rollout_steps=3, log_every=9,
+    checkpoint_every=18, device="cpu", network=TINY_NET,
+)
+"""About a second per run on the small simulator dataset."""
+
+
+def _timeless(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rows]
+
+
+@pytest.mark.parametrize("algo", ["bc-sac", "sac", "bc"])
+def test_smoke_run_is_deterministic(sim_ds: Path, tmp_path: Path, algo: str) -> None:
+    cfg = replace(SMOKE, algo=algo)
+    first = train(sim_ds, cfg, tmp_path / "a")
+    second = train(sim_ds, cfg, tmp_path / "b")
+    assert first["status"] == "done" and first["step"] == cfg.steps
+    rows = read_metrics(tmp_path / "a")
+    assert [r["step"] for r in rows] == [9, 18, 27, 36]
+    assert _timeless(rows) == _timeless(read_metrics(tmp_path / "b"))
+    assert _timeless([first["final"]]) == _timeless([second["final"]])
+    assert list((tmp_path / "a" / "tb").glob("events.out.tfevents.*"))
+    policy = load_policy(tmp_path / "a")
+    assert policy.name == algo
+    losses = {"bc-sac": "il_loss", "sac": "critic_loss", "bc": "bc_loss"}[algo]
+    assert all(r[losses] is not None for r in rows)
+    other = train(sim_ds, replace(cfg, seed=1), tmp_path / "c")
+    assert _timeless([other["final"]]) != _timeless([first["final"]])
+
+
+def test_schedule_and_sample_to_insert_ratio_are_counted(sim_ds: Path, tmp_path: Path) -> None:
+    cfg = replace(SMOKE, steps=270, log_every=270, checkpoint_every=270, batch_size=8,
+                  min_replay=32, rollout_steps=4)
+    info = train(sim_ds, cfg, tmp_path / "run")
+    counts, final = info["counts"], info["final"]
+    assert counts["rl"] == 240 and counts["il"] == 30  # one IL update after every 8 RL updates
+    ratio = final["samples"] / (final["inserts"] - cfg.min_replay)
+    assert ratio == pytest.approx(8.0, rel=0.05)
+    assert final["samples"] == 240 * cfg.batch_size
+
+
+def test_a_run_folder_is_not_overwritten(sim_ds: Path, tmp_path: Path) -> None:
+    train(sim_ds, replace(SMOKE, algo="bc"), tmp_path / "run")
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(sim_ds, replace(SMOKE, algo="bc"), tmp_path / "run")
+    with pytest.raises(ValueError, match="another dataset or config"):
+        train(sim_ds, replace(SMOKE, algo="bc", seed=5), tmp_path / "run", resume=True)
+    done = train(sim_ds, replace(SMOKE, algo="bc"), tmp_path / "run", resume=True)
+    assert done["step"] == SMOKE.steps  # already finished: nothing to do
+
+
+def test_top_buckets_need_buckets(sim_ds: Path, tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="bcsac bucket"):
+        train(sim_ds, replace(SMOKE, train_on="top10"), tmp_path / "run")
+
+
+def test_killed_run_resumes_to_the_same_step_count(sim_ds: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    steps = 600
+    args = ["train", str(sim_ds), "--out", str(run), "--algo", "bc-sac", "--steps", str(steps),
+            "--workers", "0", "--device", "cpu", "--set", "checkpoint_every=40",
+            "--set", "log_every=20", "--set", "min_replay=48", "--set", "batch_size=16",
+            "--set", "envs_per_worker=4", "--set", "rollout_steps=3",
+            "--set", f"network={json.dumps(_net_dict())}"]
+    proc = subprocess.Popen([sys.executable, "-c", "from bcsac.cli import app; app()", *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONHASHSEED": "0"})
+    deadline = time.monotonic() + 120
+    while latest_checkpoint(run) is None and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = load_checkpoint(latest_checkpoint(run))["step"]  # type: ignore[arg-type]
+    assert 0 < killed_at < steps and read_run(run)["status"] == "running"
+    result = CliRunner().invoke(app, [*args, "--resume", "--json"])
+    assert result.exit_code == 0, result.output
+    info = read_run(run)
+    assert info["status"] == "done" and info["step"] == steps
+    assert load_checkpoint(latest_checkpoint(run))["step"] == steps  # type: ignore[arg-type]
+    load_policy(run)
+    logged = [r["step"] for r in read_metrics(run)]
+    assert logged == sorted(set(logged)) and logged[-1] == steps
+
+
+def _net_dict() -> dict[str, object]:
+    return {"hidden_sizes": [16], "encoder": {"d_model": 8, "num_latents": 2, "num_heads": 1}}
