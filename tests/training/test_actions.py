@@ -12,7 +12,7 @@ from bcsac.training.actions import ActionGrid, to_env, to_unit
 def test_unit_mapping_hits_the_bounds_and_round_trips() -> None:
     env = torch.tensor([[-0.6, -8.0], [0.6, 4.0], [0.0, -2.0], [0.3, 1.0]])
     unit = to_unit(env)
-    expected = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [0.5, 0.5]])
+    expected = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, -0.25], [0.5, 0.25]])
     torch.testing.assert_close(unit, expected)
     torch.testing.assert_close(to_env(unit), env)
     wild = torch.tensor([[2.0, 50.0], [-2.0, -50.0]])  # beyond the bounds: clipped
@@ -24,12 +24,24 @@ def test_unit_mapping_hits_the_bounds_and_round_trips() -> None:
 
 def test_unit_mapping_follows_the_config_and_keeps_dtype() -> None:
     cfg = SimConfig(max_steer_rad=0.5, min_accel_mps2=-6.0, max_accel_mps2=2.0)
-    env = to_env(torch.tensor([[0.0, 0.0]], dtype=torch.float64), cfg)
+    env = to_env(torch.tensor([[0.0, 0.0], [-0.5, -0.5]], dtype=torch.float64), cfg)
     assert env.dtype == torch.float64
-    torch.testing.assert_close(env, torch.tensor([[0.0, -2.0]], dtype=torch.float64))
+    torch.testing.assert_close(env, torch.tensor([[0.0, 0.0], [-0.25, -3.0]], dtype=torch.float64))
     torch.testing.assert_close(
-        to_unit(torch.tensor([[0.25, 2.0]]), cfg), torch.tensor([[0.5, 1.0]])
+        to_unit(torch.tensor([[0.25, 2.0], [0.0, -1.5]]), cfg), torch.tensor([[0.5, 1.0],
+                                                                             [0.0, -0.25]])
     )
+    one_sided = SimConfig(min_accel_mps2=1.0, max_accel_mps2=3.0)  # affine: unit 0 = midpoint
+    torch.testing.assert_close(to_env(torch.zeros(1, 2), one_sided), torch.tensor([[0.0, 2.0]]))
+
+
+def test_unit_zero_is_the_zero_action() -> None:
+    """An untrained actor (mean near 0) keeps speed and heading rather than braking."""
+    torch.testing.assert_close(to_env(torch.zeros(3, 2)), torch.zeros(3, 2))
+    u = torch.linspace(-1, 1, 101)[:, None].expand(101, 2)
+    env = to_env(u)
+    assert (env[1:] >= env[:-1]).all()  # monotone on both axes
+    torch.testing.assert_close(to_unit(env), u)
 
 
 def test_grid_has_217_classes_with_endpoints() -> None:

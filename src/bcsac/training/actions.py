@@ -1,8 +1,10 @@
 """Action spaces of the learned policies, over the simulator's action bounds (:class:`SimConfig`).
 
-- unit actions: the actor's tanh output in [-1, 1]^2, mapped affinely onto
-  [-max_steer_rad, max_steer_rad] x [min_accel_mps2, max_accel_mps2] (so unit 0 is steer 0 and
-  accel (min + max) / 2 = -2 m/s^2 with the default bounds);
+- unit actions: the actor's tanh output in [-1, 1]^2, mapped onto
+  [-max_steer_rad, max_steer_rad] x [min_accel_mps2, max_accel_mps2] linearly on each side of
+  zero (unit -1 / 0 / 1 is the lower bound / 0 / the upper bound), so unit 0 is steer 0 and
+  accel 0: an untrained actor, whose mean is near 0, keeps its speed instead of braking at
+  (min + max) / 2 = -2 m/s^2. Bounds that do not straddle 0 are mapped affinely;
 - :class:`ActionGrid`: the BC baseline's 31 x 7 = 217 discrete actions, evenly spaced over the
   same bounds including the endpoints, indexed steer-major (``index = steer_bin * 7 + accel_bin``).
 
@@ -25,18 +27,29 @@ ACTION_DIM = 2
 """(steer, accel)."""
 
 
+def _scales(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(2,) centre, (2,) scale below it and (2,) scale above it of each axis: 0 and the bounds'
+    magnitudes when they straddle 0, else the midpoint and the half range on both sides."""
+    straddle = (lo <= 0) & (hi >= 0) & (lo < hi)
+    mid = torch.where(straddle, torch.zeros_like(lo), 0.5 * (lo + hi))
+    return mid, mid - lo, hi - mid
+
+
 def to_unit(env_actions: torch.Tensor, cfg: SimConfig | None = None) -> torch.Tensor:
     """(..., 2) env actions -> (..., 2) unit actions in [-1, 1] (clipped to the bounds first, as
     the simulator clips them)."""
     lo, hi = action_bounds(cfg or SimConfig(), env_actions)
-    unit = 2.0 * (env_actions - lo) / (hi - lo) - 1.0
-    return unit.clamp(-1.0, 1.0)
+    mid, below, above = _scales(lo, hi)
+    d = env_actions - mid
+    return torch.where(d < 0, d / below, d / above).clamp(-1.0, 1.0)
 
 
 def to_env(unit_actions: torch.Tensor, cfg: SimConfig | None = None) -> torch.Tensor:
     """(..., 2) unit actions (clipped to [-1, 1]) -> (..., 2) env actions within the bounds."""
     lo, hi = action_bounds(cfg or SimConfig(), unit_actions)
-    return lo + 0.5 * (unit_actions.clamp(-1.0, 1.0) + 1.0) * (hi - lo)
+    mid, below, above = _scales(lo, hi)
+    u = unit_actions.clamp(-1.0, 1.0)
+    return mid + torch.where(u < 0, u * below, u * above)
 
 
 @dataclass(frozen=True)

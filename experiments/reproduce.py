@@ -1,0 +1,160 @@
+"""Reproduce the shape of the paper's table (SPEC section 8) on synthetic data.
+
+Builds (once; reused from ``--cache``) a hazard-rich synthetic dataset with expert actions,
+difficulty labels, a difficulty model, scores and buckets; trains BC, SAC and BC-SAC on the
+training buckets All and Top10 with three seeds each (``--steps`` learner updates per run,
+``--parallel`` runs at a time, each in its own process with one torch thread); evaluates every
+run on the test split's Top1 / Top10 / Top50 / All slices; and writes ``bcsac report``'s table
+plus ``docs/results.md`` with the command, the budget, the machine, the table and whether the
+shape was reached:
+
+* BC-SAC's Top1 failure rate <= 0.7 x BC's and <= SAC's (trained on All and on Top10), and
+* BC-SAC's route progress on All >= 0.85 of the expert's (the progress ratio is policy / expert).
+
+Usage:
+  python experiments/reproduce.py --cache /tmp/repro [--steps 3000] [--seeds 0 1 2]
+      [--logs 48] [--parallel 2] [--doc docs/results.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bcsac.difficulty import pipeline as stages
+from bcsac.ingest.config import IngestConfig
+from bcsac.ingest.pipeline import ingest
+from bcsac.inverse_dynamics.pipeline import infer_actions
+from bcsac.synth import SynthConfig
+from bcsac.synth.corpus import write_corpus
+from bcsac.training.config import TrainConfig
+from bcsac.training.evaluate import evaluate
+from bcsac.training.report import report
+from bcsac.training.trainer import train
+
+ALGOS = ("bc", "sac", "bc-sac")
+TRAIN_ON = ("all", "top10")
+
+
+def make_dataset(root: Path, logs: int) -> Path:
+    """Synthetic logs -> ingest -> infer-actions -> difficulty label/train/score -> bucket."""
+    ds = root / "ds"
+    if (ds / ".complete").is_file():
+        return ds
+    shutil.rmtree(root / "logs", ignore_errors=True)
+    shutil.rmtree(ds, ignore_errors=True)
+    synth = SynthConfig(seed=7, num_logs=logs, minutes=2.0, hazard_rate_per_min=6.0,
+                        num_vehicles=8, num_days=max(logs // 8, 1))
+    write_corpus(root / "logs", synth, "mcap")
+    ingest(root / "logs", ds, IngestConfig(max_agents=32, test_fraction=0.3), workers=2)
+    infer_actions(ds, workers=2)
+    stages.label(ds)
+    stages.train(ds, workers=2)
+    stages.score(ds)
+    stages.bucket(ds)
+    (ds / ".complete").write_text("ok")
+    return ds
+
+
+def run_one(job: tuple[str, str, int, int, str, str]) -> dict[str, Any]:
+    """Train and evaluate one (algo, train_on, seed); a finished run is reused."""
+    algo, train_on, seed, steps, ds, runs = job
+    torch.set_num_threads(1)
+    cfg = TrainConfig(algo=algo, train_on=train_on, seed=seed, steps=steps, num_workers=0,
+                      device="cpu", checkpoint_every=max(steps // 4, 1),
+                      log_every=max(steps // 20, 1))
+    run = Path(runs) / f"{algo}-{train_on}-s{seed}"
+    t0 = time.perf_counter()
+    info = train(ds, cfg, run, resume=True)
+    t_train = time.perf_counter() - t0
+    if not (run / "eval.json").is_file():
+        evaluate(run, device="cpu")
+    return {"run": str(run), "train_s": t_train, "step": info["step"]}
+
+
+def shape(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """The checks of the module docstring -> (what, holds, numbers)."""
+    rows = {(r["algo"], r["train_on"]): r for r in rep["rows"]}
+    out = []
+    for train_on in TRAIN_ON:
+        mean = {a: rows[(a, train_on)]["failure_pct"]["top1"]["mean"] for a in ALGOS
+                if (a, train_on) in rows}
+        if len(mean) == len(ALGOS) and None not in mean.values():
+            ok = mean["bc-sac"] <= 0.7 * mean["bc"] and mean["bc-sac"] <= mean["sac"]
+            out.append((f"train {train_on}: BC-SAC Top1 <= 0.7 x BC and <= SAC", ok,
+                        f"BC-SAC {mean['bc-sac']:.2f} %, BC {mean['bc']:.2f} %, "
+                        f"SAC {mean['sac']:.2f} %"))
+        prog = rows.get(("bc-sac", train_on), {}).get("progress_pct_all", {}).get("mean")
+        if prog is not None:
+            out.append((f"train {train_on}: BC-SAC progress on All >= 85 % of the expert's",
+                        prog >= 85.0, f"{prog:.1f} %"))
+    return out
+
+
+def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str, Any],
+              timings: list[dict[str, Any]], ds: Path) -> None:
+    manifest = json.loads((ds / "manifest.json").read_text())
+    splits = {s: v["segments"] for s, v in manifest["splits"].items()}
+    checks = shape(rep)
+    lines = [
+        "# Results: the paper's table on synthetic data", "",
+        "Produced by:", "", "```bash",
+        "python " + " ".join(sys.argv), "```", "",
+        f"- **Budget:** {args.steps} learner updates per run (batch 64 for SAC / BC-SAC, 256 for "
+        "BC; the paper's hyper-parameters otherwise, `TrainConfig` defaults), seeds "
+        f"{' '.join(map(str, args.seeds))}, rollouts in the learner's process.",
+        f"- **Data:** {args.logs} synthetic two-minute logs (hazard-rich, seed 7), "
+        f"segments {splits}; buckets from the train split's difficulty scores.",
+        f"- **Machine:** {platform.machine()}, {os.cpu_count()} CPUs, torch "
+        f"{torch.__version__}, no GPU; {args.parallel} runs in parallel, one thread each.",
+        f"- **Wall time:** {sum(t['train_s'] for t in timings) / max(len(timings), 1):.0f} s of "
+        "training per run on average.", "",
+        "Failure rate in % (mean ± std over seeds) on each test slice; progress = route "
+        "progress ratio against the expert, in %.", "",
+        (rep_dir / "results.md").read_text(), "",
+        "## The shape to reach", "",
+    ]
+    lines += [f"- {'met' if ok else '**not met**'}: {what} ({nums})" for what, ok, nums in checks]
+    lines += ["", "Plots: `failure_vs_difficulty.png` and `actions.png` in the report folder "
+              f"(`{rep_dir}`).", ""]
+    doc.write_text("\n".join(lines))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--logs", type=int, default=48)
+    ap.add_argument("--parallel", type=int, default=2)
+    ap.add_argument("--doc", type=Path, default=Path("docs/results.md"))
+    args = ap.parse_args()
+    args.cache.mkdir(parents=True, exist_ok=True)
+    ds = make_dataset(args.cache, args.logs)
+    runs = args.cache / f"runs-{args.steps}"
+    jobs = [(a, t, s, args.steps, str(ds), str(runs)) for t in TRAIN_ON for a in ALGOS
+            for s in args.seeds]
+    with ProcessPoolExecutor(args.parallel) as pool:
+        timings = list(pool.map(run_one, jobs))
+    for t in timings:
+        print(f"{t['run']}: {t['step']} updates, {t['train_s']:.0f} s")
+    rep_dir = args.cache / f"report-{args.steps}"
+    rep = report([Path(t["run"]) for t in timings], rep_dir)
+    write_doc(args.doc, args, rep_dir, rep, timings, ds)
+    print((rep_dir / "results.md").read_text())
+    for what, ok, nums in shape(rep):
+        print(f"{'met' if ok else 'NOT MET'}: {what} ({nums})")
+
+
+if __name__ == "__main__":
+    main()
