@@ -1,7 +1,7 @@
 """Transitions: the one format the demo workers, the rollout workers and the replay buffers share.
 
 A :class:`Transitions` holds N rows ``(obs_t, a_t, r_{t+1}, obs_{t+1}, terminal)``. Actions are in
-*unit* form: the env action (steer_rad, accel_mps2) mapped affinely from the
+*unit* form: the env action (steer_rad, accel_mps2) mapped from the
 :class:`~bcsac.sim.config.SimConfig` bounds to [-1, 1]^2 (:func:`bcsac.training.actions.to_unit`)
 and clipped to +-(1 - :data:`UNIT_EPS`),
 so that ``atanh`` of a stored action (the tanh-squashed actor's log-likelihood) is finite.
