@@ -111,3 +111,28 @@ def test_killed_run_resumes_to_the_same_step_count(sim_ds: Path, tmp_path: Path)
 
 def _net_dict() -> dict[str, object]:
     return {"hidden_sizes": [16], "encoder": {"d_model": 8, "num_latents": 2, "num_heads": 1}}
+
+
+def test_worker_processes_give_the_same_run_as_in_process(sim_ds: Path, tmp_path: Path) -> None:
+    cfg = replace(SMOKE, steps=18)
+    inline = train(sim_ds, cfg, tmp_path / "inline")
+    local = train(sim_ds, replace(cfg, num_workers=1, engine="local"), tmp_path / "local")
+    same = _timeless(read_metrics(tmp_path / "local"))
+    assert _timeless(read_metrics(tmp_path / "inline")) == same
+    assert inline["counts"] == local["counts"]
+
+
+@pytest.mark.ray
+def test_engine_ray_smoke_run(sim_ds: Path, tmp_path: Path) -> None:
+    """``--engine ray``: the same rollout workers as Ray actors give the same run."""
+    ray = pytest.importorskip("ray")
+    cfg = replace(SMOKE, steps=18)
+    train(sim_ds, cfg, tmp_path / "inline")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        info = train(sim_ds, replace(cfg, num_workers=1, engine="ray"), tmp_path / "ray")
+    finally:
+        ray.shutdown()
+    assert info["status"] == "done" and info["step"] == cfg.steps
+    assert _timeless(read_metrics(tmp_path / "inline")) == _timeless(read_metrics(tmp_path / "ray"))
+    load_policy(tmp_path / "ray")
