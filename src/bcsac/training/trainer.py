@@ -77,6 +77,15 @@ def _check_dataset(ds: Path, cfg: TrainConfig) -> dict[str, Any]:
     return manifest
 
 
+RESUMABLE_CHANGES = ("steps", "device", "engine", "checkpoint_every", "log_every")
+"""Config fields a resumed run may change: more (or fewer) updates, another device or engine,
+other logging intervals. Every other field must equal the run's."""
+
+
+def _identity(config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in RESUMABLE_CHANGES}
+
+
 def _open_run(run: Path, ds: Path, cfg: TrainConfig, resume: bool) -> dict[str, Any]:
     """Create ``run`` (or check that it is this run, when resuming) -> its run.json."""
     want = {"dataset": str(ds.resolve()), "config": to_dict(cfg), "config_hash": config_hash(cfg)}
@@ -85,9 +94,15 @@ def _open_run(run: Path, ds: Path, cfg: TrainConfig, resume: bool) -> dict[str, 
         if not resume:
             raise FileExistsError(f"{run} already holds a run; pass --resume to continue it or "
                                   f"choose another --out")
-        if info["config_hash"] != want["config_hash"] or info["dataset"] != want["dataset"]:
+        if (_identity(info["config"]) != _identity(want["config"])
+                or info["dataset"] != want["dataset"]):
             raise ValueError(f"{run} was started with another dataset or config; it cannot be "
-                             "resumed with these (its config is in run.json)")
+                             "resumed with these (its config is in run.json; only "
+                             f"{', '.join(RESUMABLE_CHANGES)} may change)")
+        if info.get("status") == "done" and int(info.get("step", 0)) >= cfg.steps:
+            return info
+        info.update(want, status="running")
+        write_run(run, {k: v for k, v in info.items() if k not in ("format", "version")})
         return info
     info = {**want, "status": "running", "step": 0, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_run(run, info)
