@@ -88,7 +88,8 @@ def _identity(config: dict[str, Any]) -> dict[str, Any]:
 
 def _open_run(run: Path, ds: Path, cfg: TrainConfig, resume: bool) -> dict[str, Any]:
     """Create ``run`` (or check that it is this run, when resuming) -> its run.json."""
-    want = {"dataset": str(ds.resolve()), "config": to_dict(cfg), "config_hash": config_hash(cfg)}
+    want: dict[str, Any] = {"dataset": str(ds.resolve()), "config": to_dict(cfg),
+                            "config_hash": config_hash(cfg)}
     if (run / "run.json").is_file():
         info = read_run(run)
         if not resume:
