@@ -1,6 +1,7 @@
-# bcsac: `make demo` runs the pipeline on the built-in synthetic sample (a simulated policy table,
-# $(DEMO)/scene.png, difficulty labels / model / scores, and the bucket table with
-# $(DEMO)/ds/plots/buckets.png), `make test` runs the tests.
+# bcsac: `make demo` runs the whole pipeline on the built-in synthetic sample (a simulated policy
+# table, $(DEMO)/scene.png, difficulty labels / model / scores, the bucket table with
+# $(DEMO)/ds/plots/buckets.png, a short BC-SAC and BC training, their evaluation and the results
+# table in $(DEMO)/report/), `make test` runs the tests.
 # Both build .venv first when it is missing or pyproject.toml changed.
 
 PYTHON ?= python3
@@ -38,6 +39,11 @@ demo: $(STAMP)
 	$(BIN)/bcsac difficulty train $(DEMO)/ds
 	$(BIN)/bcsac difficulty score $(DEMO)/ds
 	$(BIN)/bcsac bucket $(DEMO)/ds --top 10
+	$(BIN)/bcsac train $(DEMO)/ds --algo bc-sac --train-on all --steps 500 --out $(DEMO)/runs/bc-sac
+	$(BIN)/bcsac train $(DEMO)/ds --algo bc --train-on all --steps 500 --out $(DEMO)/runs/bc
+	$(BIN)/bcsac evaluate $(DEMO)/runs/bc-sac
+	$(BIN)/bcsac evaluate $(DEMO)/runs/bc
+	$(BIN)/bcsac report $(DEMO)/runs/bc-sac $(DEMO)/runs/bc --out $(DEMO)/report
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
@@ -51,6 +57,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/inverse_dynamics.py
 	$(BIN)/python benchmarks/simulator.py
 	$(BIN)/python benchmarks/difficulty.py
+	$(BIN)/python benchmarks/learner.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache .mypy_cache .ruff_cache
