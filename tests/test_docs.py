@@ -41,6 +41,7 @@ def datasets(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "docs/inverse_dynamics.md",
         "docs/metrics.md",
         "docs/simulator.md",
+        "docs/training.md",
         "docs/difficulty.md",  # last: its example adds difficulty tables to DS
     ],
 )
@@ -54,11 +55,11 @@ def test_python_blocks_run(
     blocks = _blocks(doc)
     assert blocks, f"{doc} has no python examples"
     # formats.md reads ../shared relative to the repository; the dataset docs read DS / ds;
-    # simulator.md reads DS, the shared synthetic simulator dataset (road edges, lights, actions),
-    # from a folder of its own where it writes its pictures
+    # simulator.md and training.md read DS, the shared synthetic simulator dataset (road edges,
+    # lights, actions), from a folder of their own where they write pictures and runs
     if doc == "docs/formats.md":
         monkeypatch.chdir(ROOT)
-    elif doc == "docs/simulator.md":
+    elif doc in ("docs/simulator.md", "docs/training.md"):
         (tmp_path / "DS").symlink_to(request.getfixturevalue("sim_ds"), target_is_directory=True)
         monkeypatch.chdir(tmp_path)
     else:
