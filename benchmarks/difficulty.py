@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import statistics
+import sys
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -41,6 +39,9 @@ from bcsac.ingest.pipeline import ingest
 from bcsac.synth import SynthConfig
 from bcsac.synth.corpus import write_corpus
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import median_s  # noqa: E402
+
 
 def make_dataset(root: Path) -> Path:
     ds = root / "difficulty-bench-ds"
@@ -53,15 +54,6 @@ def make_dataset(root: Path) -> Path:
     ingest(logs, ds, workers=2)
     (ds / ".complete").write_text("ok")
     return ds
-
-
-def median_s(fn: Callable[[], object], reps: int) -> float:
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def drop_table(ds: Path, name: str) -> None:

@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import statistics
+import sys
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -39,6 +37,9 @@ from bcsac.training.engines import RolloutActor, WorkerSpec
 from bcsac.training.learner import Learner
 from bcsac.training.replay import ReplayBuffer
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import median_s  # noqa: E402
+
 
 def make_dataset(root: Path) -> Path:
     ds = root / "learner-bench-ds"
@@ -50,15 +51,6 @@ def make_dataset(root: Path) -> Path:
     infer_actions(ds, workers=2)
     (ds / ".complete").write_text("ok")
     return ds
-
-
-def median_s(fn: Callable[[], object], reps: int) -> float:
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:
