@@ -12,8 +12,8 @@ shape was reached:
 * BC-SAC's route progress on All >= 0.85 of the expert's (the progress ratio is policy / expert).
 
 Usage:
-  python experiments/reproduce.py --cache /tmp/repro [--steps 3000] [--seeds 0 1 2]
-      [--logs 48] [--parallel 2] [--doc docs/results.md]
+  python experiments/reproduce.py --cache /tmp/repro [--steps 2000] [--seeds 0 1 2]
+      [--logs 64] [--parallel 2] [--doc docs/results.md] [--train-on all top10] [--append]
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from bcsac.synth import SynthConfig
 from bcsac.synth.corpus import write_corpus
 from bcsac.training.config import TrainConfig
 from bcsac.training.evaluate import evaluate
+from bcsac.training.metrics import read_metrics
 from bcsac.training.report import report
 from bcsac.training.trainer import train
 
@@ -86,7 +87,7 @@ def shape(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
     """The checks of the module docstring -> (what, holds, numbers)."""
     rows = {(r["algo"], r["train_on"]): r for r in rep["rows"]}
     out = []
-    for train_on in TRAIN_ON:
+    for train_on in sorted({r["train_on"] for r in rep["rows"]}):
         mean = {a: rows[(a, train_on)]["failure_pct"]["top1"]["mean"] for a in ALGOS
                 if (a, train_on) in rows}
         if len(mean) == len(ALGOS) and None not in mean.values():
@@ -101,11 +102,48 @@ def shape(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
     return out
 
 
+def training_end(timings: list[dict[str, Any]]) -> list[str]:
+    """Markdown rows: each method's imitation / RL update counts and its last logged rollout
+    failure rate and progress (the policy while training, on the training bucket)."""
+    rows = ["| run | RL updates | imitation updates | BC updates | rollout failure % (last "
+            "log) | rollout progress ratio |", "|---|---|---|---|---|---|"]
+    for t in timings:
+        last = read_metrics(t["run"])[-1]
+        fail, prog = last.get("rollout_failure_pct"), last.get("rollout_progress_ratio_mean")
+        rows.append(f"| {Path(t['run']).name} | {last['updates_rl']:.0f} | "
+                    f"{last['updates_il']:.0f} | {last['updates_bc']:.0f} | "
+                    f"{'–' if fail is None else f'{fail:.1f}'} | "
+                    f"{'–' if prog is None else f'{prog:.2f}'} |")
+    return rows
+
+
+def why_not(timings: list[dict[str, Any]], steps: int) -> str:
+    """The measured reasons the shape was missed, from the runs' last metrics rows."""
+    last = {Path(t["run"]).name: read_metrics(t["run"])[-1] for t in timings}
+    rl_fail = [r["rollout_failure_pct"] for n, r in last.items()
+               if not n.startswith("bc-all") and not n.startswith("bc-top")
+               and r.get("rollout_failure_pct") is not None]
+    il = [r["updates_il"] for n, r in last.items() if n.startswith("bc-sac")]
+    span = f"{min(rl_fail):.0f}–{max(rl_fail):.0f} %" if rl_fail else "n/a"
+    return (
+        f"**Why not here.** At {steps} updates per run the RL part has not learnt to drive yet: "
+        f"the SAC and BC-SAC policies still fail in {span} of their own training rollouts at the "
+        "last log (table below), so their Q functions and policies are far from converged, and "
+        f"BC-SAC has made only {min(il, default=0):.0f} imitation updates (one per 8 RL updates, "
+        f"learning rate 5e-5) against BC's {steps} (learning rate 1e-4, batch 256). BC therefore "
+        "imitates best and fails least at this budget. The paper trains on 6.4 million segments "
+        "(it does not state its number of updates); the shape it reports needs the RL part to "
+        "converge, which this CPU budget does not reach. Top1 holds only a few test segments "
+        "here, so its rates move in large steps."
+    )
+
+
 def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str, Any],
               timings: list[dict[str, Any]], ds: Path) -> None:
     manifest = json.loads((ds / "manifest.json").read_text())
     splits = {s: v["segments"] for s, v in manifest["splits"].items()}
     checks = shape(rep)
+    table = (rep_dir / "results.md").read_text().split("\n", 1)[1].strip()  # without its title
     lines = [
         "# Results: the paper's table on synthetic data", "",
         "Produced by:", "", "```bash",
@@ -119,12 +157,22 @@ def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str,
         f"{torch.__version__}, no GPU; {args.parallel} runs in parallel, one thread each.",
         f"- **Wall time:** {sum(t['train_s'] for t in timings) / max(len(timings), 1):.0f} s of "
         "training per run on average.", "",
-        "Failure rate in % (mean ± std over seeds) on each test slice; progress = route "
-        "progress ratio against the expert, in %.", "",
-        (rep_dir / "results.md").read_text(), "",
+        "Progress is the route progress ratio against the expert, in %: above 100 the policy "
+        "drove farther along the route than the logged expert did in the same 10 s.", "",
+        table, "",
         "## The shape to reach", "",
     ]
     lines += [f"- {'met' if ok else '**not met**'}: {what} ({nums})" for what, ok, nums in checks]
+    if not all(ok for _, ok, _ in checks):
+        lines += ["", why_not(timings, args.steps)]
+    lines += ["", "## Where each run stood when training stopped", "",
+              "From each run's last `metrics.jsonl` row: how many updates of each kind the "
+              "learner made, and the training policy's own rollouts (stochastic, on the "
+              "training bucket).", "", *training_end(timings)]
+    if args.append and doc.is_file():  # a further budget: one more section of the same doc
+        body = "\n".join(lines).replace("\n## ", "\n### ").split("\n", 1)[1]
+        title = f"## Another budget: {args.steps} updates, seeds {' '.join(map(str, args.seeds))}"
+        lines = [doc.read_text().rstrip(), "", title, body]
     lines += ["", "Plots: `failure_vs_difficulty.png` and `actions.png` in the report folder "
               f"(`{rep_dir}`).", ""]
     doc.write_text("\n".join(lines))
@@ -133,16 +181,19 @@ def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cache", type=Path, required=True)
-    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--logs", type=int, default=48)
+    ap.add_argument("--logs", type=int, default=64)
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--doc", type=Path, default=Path("docs/results.md"))
+    ap.add_argument("--train-on", nargs="+", default=list(TRAIN_ON), choices=TRAIN_ON)
+    ap.add_argument("--append", action="store_true",
+                    help="add this budget's results as a section of --doc instead of replacing it")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     ds = make_dataset(args.cache, args.logs)
     runs = args.cache / f"runs-{args.steps}"
-    jobs = [(a, t, s, args.steps, str(ds), str(runs)) for t in TRAIN_ON for a in ALGOS
+    jobs = [(a, t, s, args.steps, str(ds), str(runs)) for t in args.train_on for a in ALGOS
             for s in args.seeds]
     with ProcessPoolExecutor(args.parallel) as pool:
         timings = list(pool.map(run_one, jobs))

@@ -80,10 +80,10 @@ def test_fixed_alpha_stays_fixed() -> None:
 def test_imitation_raises_the_demo_log_likelihood() -> None:
     lr = learner("bc-sac", il_lr=1e-2)
     demo = batch(16, 5)
-    before = float(lr.actor.log_prob(demo.obs, demo.action).mean())
+    before = float(lr.actor.log_prob(demo.obs, demo.action).mean().detach())
     for _ in range(30):
         lr.il_update(demo)
-    assert float(lr.actor.log_prob(demo.obs, demo.action).mean()) > before + 0.5
+    assert float(lr.actor.log_prob(demo.obs, demo.action).mean().detach()) > before + 0.5
 
 
 def test_bc_learns_the_grid_class() -> None:
