@@ -28,8 +28,12 @@ class DifficultyConfig:
     """A segment where the planner collides is hard (label 1)."""
     label_on_near_miss: bool = True
     """A segment where the planner comes closer than ``near_miss_m`` to another box is hard."""
-    near_miss_m: float = 1.0
-    """Near-miss distance in m (the simulator's ``SimConfig.near_miss_m``)."""
+    near_miss_m: float = 0.3
+    """Near-miss distance in m for the labels (given to the simulator as its
+    ``SimConfig.near_miss_m``). 0.3 m rather than the simulator's 1 m: with 1 m about a fifth of
+    hazard-rich segments are hard for IDM (which passes close to traffic in normal driving), and
+    a Top1 bucket can then be at most 1 / 0.21 = 4.8x richer in hard segments than All; see
+    docs/difficulty.md."""
     batch_size: int = 256
     """Segments simulated at once when labelling."""
     time_stride: int = 5
