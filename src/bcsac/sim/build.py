@@ -582,6 +582,18 @@ def read_ego_actions(ds: Path | str, split: str) -> pa.Table | None:
     return table.filter(pc.equal(table["agent_index"], 0))
 
 
+def read_split(
+    ds: Path | str, split: str, segment_ids: list[str] | None = None
+) -> tuple[SegmentArrays, pa.Table | None, list[str]]:
+    """The split's arrays, its ego ``actions`` rows (None without the table) and the segment ids
+    to use (``segment_ids``, default every one), read once; KeyError names the ids that are not
+    in the split."""
+    arrays = load_segments(ds, split)
+    ids = arrays.segment_id.tolist() if segment_ids is None else list(segment_ids)
+    select_segments(arrays, ids, f"split {split!r} of {ds}")  # unknown ids fail here
+    return arrays, read_ego_actions(ds, split), ids
+
+
 def load_scenes(
     ds: Path | str,
     split: str = "train",
@@ -617,10 +629,7 @@ def iter_scene_batches(
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be at least 1, not {batch_size}")
-    arrays = load_segments(ds, split)
-    ids = arrays.segment_id.tolist() if segment_ids is None else list(segment_ids)
-    select_segments(arrays, ids, f"split {split!r} of {ds}")  # unknown ids fail before any batch
-    actions = read_ego_actions(ds, split)
+    arrays, actions, ids = read_split(ds, split, segment_ids)  # unknown ids fail before any batch
     for start in range(0, len(ids), batch_size):
         batch = select_segments(arrays, ids[start : start + batch_size])
         yield build_scenes(batch, actions, cfg, device, obs_cfg=obs_cfg)

@@ -26,8 +26,7 @@ from typing import Any
 
 import torch
 
-from bcsac.datasets.api import load_segments
-from bcsac.sim.build import build_scenes, read_ego_actions, select_segments
+from bcsac.sim.build import build_scenes, read_split, select_segments
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
 from bcsac.sim.metrics import progress_ratio
@@ -107,12 +106,9 @@ class RolloutWorker:
         self.num_envs, self.device = num_envs, torch.device(device)
         self.terminate_on_failure = terminate_on_failure
         self.pool_segments, self.pool_reuse = pool_segments, pool_reuse
-        self._arrays = load_segments(ds, split)
-        self._actions = read_ego_actions(ds, split)
-        ids = self._arrays.segment_id.tolist() if segment_ids is None else list(segment_ids)
+        self._arrays, self._actions, ids = read_split(ds, split, segment_ids)
         if not ids:
             raise ValueError("a rollout worker needs at least one segment")
-        select_segments(self._arrays, ids, f"split {split!r} of {ds}")  # unknown ids fail here
         self.segment_ids = ids
         self._gen = torch.Generator()
         self._gen.manual_seed(seed)

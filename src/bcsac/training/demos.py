@@ -18,8 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import torch
 
-from bcsac.datasets.api import load_segments
-from bcsac.sim.build import build_scenes, read_ego_actions, select_segments
+from bcsac.sim.build import build_scenes, read_split, select_segments
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
 from bcsac.sim.observations import Observation
@@ -99,10 +98,7 @@ class DemoWorker:
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.batch_segments, self.device = batch_segments, torch.device(device)
         self.terminate_on_failure = terminate_on_failure
-        self._arrays = load_segments(ds, split)
-        self._actions = read_ego_actions(ds, split)
-        ids = self._arrays.segment_id.tolist() if segment_ids is None else list(segment_ids)
-        select_segments(self._arrays, ids, f"split {split!r} of {ds}")  # unknown ids fail here
+        self._arrays, self._actions, ids = read_split(ds, split, segment_ids)
         self.segment_ids = _with_actions(ids, self._actions, f"split {split!r} of {ds}")
         self.num_steps = int(self._arrays.x_m.shape[2]) - 1
         self._gen = torch.Generator()
