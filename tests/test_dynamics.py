@@ -59,6 +59,7 @@ def test_step_jacobians_match_finite_differences() -> None:
 def test_acceleration_moves_the_next_position() -> None:
     """The midpoint step lets accel reach x' (an explicit Euler step would not)."""
     state, action, wb = _random_inputs(50, 1)
+    state[:, 3] = np.abs(state[:, 3]) + 1.0  # moving forward: the no-reversing clamp is idle
     _, _, fa = step_with_jacobians(state, action, wb, DT, RF)
     dpos = np.hypot(fa[:, 0, 1], fa[:, 1, 1])
     np.testing.assert_allclose(dpos, 0.5 * DT**2, rtol=3e-2)
@@ -144,3 +145,33 @@ def test_torch_step_equals_numpy_step() -> None:
         RF,
     )
     np.testing.assert_allclose(as_f32.numpy(), step(state, action, wb, DT, RF), atol=1e-4)
+
+
+def test_braking_stops_the_car_and_never_reverses() -> None:
+    """No reversing: v' >= 0 after every step, and a step that would overshoot stops exactly."""
+    import torch
+
+    from bcsac.dynamics import step_torch
+
+    state, action, wb = _random_inputs(500, 7)
+    nxt = step(state, action, wb, DT, RF)
+    assert (nxt[:, 3] >= 0).all()
+    ours = step_torch(
+        torch.from_numpy(state), torch.from_numpy(action), torch.from_numpy(wb), DT, RF
+    )
+    assert (ours[:, 3] >= 0).all()
+    # 0.3 m/s braking at -8 m/s^2 would reach -0.23 m/s: it stops, having rolled v dt / 2
+    one = step(np.array([0.0, 0.0, 0.0, 0.3]), np.array([0.0, -8.0]), np.array(2.88), DT, RF)
+    np.testing.assert_allclose(one, [0.5 * 0.3 * DT, 0.0, 0.0, 0.0], atol=1e-12)
+    # stopped and braking: stays put
+    still = step(np.array([1.0, 2.0, 0.5, 0.0]), np.array([0.2, -3.0]), np.array(2.88), DT, RF)
+    np.testing.assert_allclose(still, [1.0, 2.0, 0.5, 0.0], atol=1e-12)
+
+
+def test_the_clamp_does_not_bind_on_forward_trajectories() -> None:
+    """Where v + a dt >= 0 the step is the plain bicycle (inverse dynamics fits stay exact)."""
+    state, action, wb = _random_inputs(300, 8)
+    state[:, 3] = np.abs(state[:, 3]) + 1.0
+    action[:, 1] = np.maximum(action[:, 1], -state[:, 3] / DT)
+    _, _, fa = step_with_jacobians(state, action, wb, DT, RF)
+    assert fa is not None and (fa[:, 3, 1] == DT).all()

@@ -16,6 +16,14 @@ inverse fit from positions):
     y'      = y + v_mid sin(psi_mid + beta) dt
     psi'    = psi + omega dt
     v'      = v + a dt
+
+No reversing (the default, ``reverse=False``): the acceleration that is applied is
+``max(a, -v / dt)``, so a step brakes to a stop (``v' = 0``, having rolled ``v dt / 2``) rather
+than driving backwards, and ``v' >= 0`` after every step whatever the start speed. The simulator
+(:func:`step_torch`) and inverse dynamics (:func:`step_with_jacobians`, whose Jacobians follow the
+clamp) share this rule; along a fitted trajectory with speeds >= 0 it never binds, since there
+``v + a dt = v' >= 0``. ``reverse=True`` is the plain model, for fitting logs of vehicles that do
+reverse (``bcsac infer-actions --set reverse=true``).
 """
 
 from __future__ import annotations
@@ -43,6 +51,9 @@ class BicycleParams:
     """Strongest braking, m/s^2 (lower bound of the action)."""
     max_accel_mps2: float = 4.0
     """Strongest acceleration, m/s^2 (upper bound of the action)."""
+    reverse: bool = False
+    """Allow speeds below 0 (driving backwards); False, as the simulator: a step brakes to a
+    stop at most."""
 
     def wheelbase_m(self, length_m: np.ndarray) -> np.ndarray:
         """(...) box length -> (...) wheelbase, m."""
@@ -75,9 +86,12 @@ def step(
     wheelbase_m: np.ndarray,
     dt_s: float,
     rear_fraction: float,
+    reverse: bool = False,
 ) -> np.ndarray:
     """One step of the bicycle: (..., 4) state, (..., 2) action, (...) wheelbase -> (..., 4)."""
-    return step_with_jacobians(state, action, wheelbase_m, dt_s, rear_fraction, jacobians=False)[0]
+    return step_with_jacobians(
+        state, action, wheelbase_m, dt_s, rear_fraction, jacobians=False, reverse=reverse
+    )[0]
 
 
 def step_with_jacobians(
@@ -87,11 +101,14 @@ def step_with_jacobians(
     dt_s: float,
     rear_fraction: float,
     jacobians: bool = True,
+    reverse: bool = False,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Next state (..., 4) and the analytic Jacobians d next / d state (..., 4, 4) and
     d next / d action (..., 4, 2) (both None when ``jacobians`` is False)."""
     x, y, psi, v = np.moveaxis(np.asarray(state, dtype=np.float64), -1, 0)
     steer, accel = np.moveaxis(np.asarray(action, dtype=np.float64), -1, 0)
+    stop = (accel < -v / dt_s) & (not reverse)  # the no-reversing clamp binds
+    accel = np.where(stop, -v / dt_s, accel)
     l_r = rear_fraction * np.asarray(wheelbase_m, dtype=np.float64)
     beta, dbeta = _slip(steer, rear_fraction)
     sin_b = np.sin(beta)
@@ -110,7 +127,11 @@ def step_with_jacobians(
     )
     if not jacobians:
         return nxt, None, None
-    return nxt, *_step_jacobians(v_mid, sin_b, beta, dbeta, l_r, cos_t, sin_t, dt_s)
+    fs, fa = _step_jacobians(v_mid, sin_b, beta, dbeta, l_r, cos_t, sin_t, dt_s)
+    # where the clamp binds, the applied acceleration is -v / dt: it follows v, not the action
+    fs[..., :, 3] -= np.where(stop[..., None], fa[..., :, 1] / dt_s, 0.0)
+    fa[..., :, 1] = np.where(stop[..., None], 0.0, fa[..., :, 1])
+    return nxt, fs, fa
 
 
 def _step_jacobians(
@@ -159,6 +180,7 @@ def rollout(
     wheelbase_m: np.ndarray,
     dt_s: float,
     rear_fraction: float,
+    reverse: bool = False,
 ) -> np.ndarray:
     """Open-loop replay: (B, 4) start, (B, T, 2) actions, (B,) wheelbase -> (B, T+1, 4) states.
 
@@ -169,7 +191,9 @@ def rollout(
     states = np.empty((n_b, n_t + 1, STATE_DIM))
     states[:, 0] = state0
     for t in range(n_t):
-        states[:, t + 1] = step(states[:, t], actions[:, t], wheelbase_m, dt_s, rear_fraction)
+        states[:, t + 1] = step(
+            states[:, t], actions[:, t], wheelbase_m, dt_s, rear_fraction, reverse
+        )
     return states
 
 
@@ -256,11 +280,14 @@ def step_torch(
     wheelbase_m: torch.Tensor,
     dt_s: float,
     rear_fraction: float,
+    reverse: bool = False,
 ) -> torch.Tensor:
     """:func:`step` for torch tensors (the simulator's step; ``tests/test_dynamics.py`` proves the
     two equal): (..., 4) state, (..., 2) action, (...) wheelbase -> (..., 4)."""
     x, y, psi, v = state.unbind(-1)
     steer, accel = action.unbind(-1)
+    if not reverse:
+        accel = torch.maximum(accel, -v / dt_s)  # no reversing: brake to a stop at most
     beta = torch.atan(rear_fraction * torch.tan(steer))
     v_mid = v + 0.5 * dt_s * accel
     omega = v_mid * torch.sin(beta) / (rear_fraction * wheelbase_m)

@@ -46,17 +46,21 @@ def exact_tracks(truth: TrueTracks, valid: np.ndarray | None = None) -> Tracks:
     )
 
 
-def truth_from_actions(s0: np.ndarray, actions: np.ndarray, length: float = 4.8) -> TrueTracks:
+def truth_from_actions(
+    s0: np.ndarray, actions: np.ndarray, length: float = 4.8, reverse: bool = False
+) -> TrueTracks:
     n = s0.shape[0]
     params = BicycleParams()
     lengths = np.full(n, length)
-    states = rollout(s0, actions, params.wheelbase_m(lengths), DT, params.rear_fraction)
+    states = rollout(s0, actions, params.wheelbase_m(lengths), DT, params.rear_fraction, reverse)
     return TrueTracks(states=states, actions=actions, length_m=lengths, width_m=np.full(n, 2.0))
 
 
-def replay_error(fit_state0: np.ndarray, actions: np.ndarray, truth: TrueTracks) -> np.ndarray:
+def replay_error(
+    fit_state0: np.ndarray, actions: np.ndarray, truth: TrueTracks, reverse: bool = False
+) -> np.ndarray:
     p = BicycleParams()
-    rep = rollout(fit_state0, actions, p.wheelbase_m(truth.length_m), DT, p.rear_fraction)
+    rep = rollout(fit_state0, actions, p.wheelbase_m(truth.length_m), DT, p.rear_fraction, reverse)
     return corner_rmse(rep, truth.states, truth.length_m[:, None], truth.width_m[:, None])
 
 
@@ -126,17 +130,33 @@ def test_vehicle_that_stops_and_starts_again() -> None:
 
 
 def test_reversing_vehicle() -> None:
+    """With ``reverse=True`` the fit follows a vehicle driving backwards."""
     actions = np.zeros((4, T, 2))
     actions[..., 0] = np.linspace(-0.2, 0.2, 4)[:, None]
     actions[:, 50:, 1] = -0.5  # reversing faster
-    truth = truth_from_actions(np.tile([0.0, 0.0, 2.0, -2.0], (4, 1)), actions)
+    truth = truth_from_actions(np.tile([0.0, 0.0, 2.0, -2.0], (4, 1)), actions, reverse=True)
+    rev = dataclasses.replace(CLEAN, reverse=True)
     for tracks, cfg, tol in (
-        (exact_tracks(truth), CLEAN, 0.01),
-        (noisy_tracks(truth, 0.02, 0.005, DT, seed=5), InverseDynamicsConfig(), 0.1),
+        (exact_tracks(truth), rev, 0.01),
+        (noisy_tracks(truth, 0.02, 0.005, DT, seed=5), InverseDynamicsConfig(reverse=True), 0.1),
     ):
         fit = fit_tracks(tracks, cfg, DT)
         assert np.sqrt(((fit.actions - truth.actions)[..., 0] ** 2).mean()) < 0.03
-        assert replay_error(fit.state0, fit.actions, truth).max() < tol
+        assert replay_error(fit.state0, fit.actions, truth, reverse=True).max() < tol
+
+
+def test_forward_only_fit_never_reverses() -> None:
+    """By default the fit uses the simulator's model: a vehicle that brakes to a stop and stays
+    there is fitted with actions whose replay stops and never rolls backwards."""
+    actions = np.zeros((3, T, 2))
+    actions[:, :40, 1] = -3.0  # 3 m/s -> 0 in 1 s, then stopped (the clamp holds it at 0)
+    truth = truth_from_actions(np.tile([0.0, 0.0, 0.5, 3.0], (3, 1)), actions)
+    assert (truth.states[..., 3] >= 0).all() and (truth.states[:, 20:, 3] == 0).all()
+    fit = fit_tracks(exact_tracks(truth), CLEAN, DT)
+    assert replay_error(fit.state0, fit.actions, truth).max() < 0.01
+    p = BicycleParams()
+    rep = rollout(fit.state0, fit.actions, p.wheelbase_m(truth.length_m), DT, p.rear_fraction)
+    assert (rep[..., 3] >= 0).all()
 
 
 def test_heading_wrap_around_pi() -> None:

@@ -34,6 +34,10 @@ class InverseDynamicsConfig:
     """Lower bound on acceleration, m/s^2."""
     max_accel_mps2: float = 4.0
     """Upper bound on acceleration, m/s^2."""
+    reverse: bool = False
+    """Fit with a bicycle that may drive backwards. False (default) fits the simulator's model,
+    whose speed never goes below 0, so fitted actions replay in the simulator as fitted; set it
+    for logs of reversing vehicles (their actions then do not replay in the simulator)."""
     corner_sigma_m: float = 0.05
     """Expected RMS corner error of the log (localisation or tracking noise), m."""
     speed_sigma_mps: float = 0.5
@@ -79,4 +83,5 @@ class InverseDynamicsConfig:
             max_steer_rad=self.max_steer_rad,
             min_accel_mps2=self.min_accel_mps2,
             max_accel_mps2=self.max_accel_mps2,
+            reverse=self.reverse,
         )

@@ -61,9 +61,9 @@ def fit_tracks(tracks: Tracks, cfg: InverseDynamicsConfig, dt_s: float) -> Track
     length, width = tracks.length_m[:, None], tracks.width_m[:, None]
     # One step from the logged pose at t (with the fit's speed, which a log may lack) to t + 1.
     start = np.concatenate([logged[:, :-1, :3], states[:, :-1, 3:]], axis=-1)
-    pred = step(start, actions, wheelbase[:, None], dt_s, params.rear_fraction)
+    pred = step(start, actions, wheelbase[:, None], dt_s, params.rear_fraction, params.reverse)
     residual = corner_rmse(pred, logged[:, 1:], length, width)
-    replay = rollout(states[:, 0], actions, wheelbase, dt_s, params.rear_fraction)
+    replay = rollout(states[:, 0], actions, wheelbase, dt_s, params.rear_fraction, params.reverse)
     replay_err = np.where(tracks.valid, corner_rmse(replay, logged, length, width), 0.0)
     valid = tracks.valid[:, :-1] & tracks.valid[:, 1:]
     residual = np.where(valid, residual, 0.0)

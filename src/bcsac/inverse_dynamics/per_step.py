@@ -21,13 +21,16 @@ def one_step_residual(
     diag_m: np.ndarray,
     dt_s: float,
     rear_fraction: float,
+    reverse: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Corner residual of one forward step and its Jacobian in the action.
 
     (..., 4) states, (..., 2) actions, (..., 3) target poses, (...) wheelbase and box diagonal ->
     residual (..., 3) whose squared norm is the mean squared corner error, Jacobian (..., 3, 2).
     """
-    nxt, _, fa = step_with_jacobians(states, actions, wheelbase_m, dt_s, rear_fraction)
+    nxt, _, fa = step_with_jacobians(
+        states, actions, wheelbase_m, dt_s, rear_fraction, reverse=reverse
+    )
     assert fa is not None
     half = 0.5 * (nxt[..., 2] - target[..., 2])
     res = np.stack(
@@ -50,7 +53,7 @@ def solve_per_step(
     lo, hi = params.lower(), params.upper()
     for _ in range(iterations):
         res, jac = one_step_residual(
-            states[:, :-1], u, target, wheelbase, diag, dt_s, params.rear_fraction
+            states[:, :-1], u, target, wheelbase, diag, dt_s, params.rear_fraction, params.reverse
         )
         grad = np.einsum("...ri,...r->...i", jac, res)
         # Projected Newton: a variable on a bound that the gradient pushes outward stays fixed.

@@ -84,7 +84,13 @@ def _residuals(z: np.ndarray, p: Problem, jacobians: bool) -> dict[str, np.ndarr
     tr, w = p.tracks, p.w
     s, u = z[..., :4], z[..., 4:]
     nxt, fs, fa = step_with_jacobians(
-        s[:, :-1], u[:, :-1], p.wheelbase_m[:, None], p.dt_s, p.params.rear_fraction, jacobians
+        s[:, :-1],
+        u[:, :-1],
+        p.wheelbase_m[:, None],
+        p.dt_s,
+        p.params.rear_fraction,
+        jacobians,
+        p.params.reverse,
     )
     wv = tr.valid.astype(np.float64)
     half = 0.5 * (s[..., 2] - tr.heading_rad)

@@ -68,7 +68,7 @@ def true_tracks(
         ],
         axis=-1,
     )
-    states = rollout(s0, actions, wheelbase, dt_s, params.rear_fraction)
+    states = rollout(s0, actions, wheelbase, dt_s, params.rear_fraction, params.reverse)
     return TrueTracks(states=states, actions=actions, length_m=length, width_m=width)
 
 
