@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
+from bcsac.sim.build import load_scenes
 from bcsac.sim.config import SimConfig
+from bcsac.sim.env import Simulator
 from bcsac.training.actions import ActionGrid, to_env, to_unit
 
 
 def test_unit_mapping_hits_the_bounds_and_round_trips() -> None:
     env = torch.tensor([[-0.6, -8.0], [0.6, 4.0], [0.0, -2.0], [0.3, 1.0]])
     unit = to_unit(env)
-    expected = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, -0.25], [0.5, 0.25]])
+    expected = torch.tensor([[-1.0, -1.0], [1.0, 0.5], [0.0, -0.25], [0.5, 0.125]])
     torch.testing.assert_close(unit, expected)
     torch.testing.assert_close(to_env(unit), env)
     wild = torch.tensor([[2.0, 50.0], [-2.0, -50.0]])  # beyond the bounds: clipped
-    torch.testing.assert_close(to_unit(wild), torch.tensor([[1.0, 1.0], [-1.0, -1.0]]))
+    torch.testing.assert_close(to_unit(wild), torch.tensor([[1.0, 0.5], [-1.0, -1.0]]))
     torch.testing.assert_close(
         to_env(3.0 * to_unit(wild)), torch.tensor([[0.6, 4.0], [-0.6, -8.0]])
     )
@@ -28,8 +32,8 @@ def test_unit_mapping_follows_the_config_and_keeps_dtype() -> None:
     assert env.dtype == torch.float64
     torch.testing.assert_close(env, torch.tensor([[0.0, 0.0], [-0.25, -3.0]], dtype=torch.float64))
     torch.testing.assert_close(
-        to_unit(torch.tensor([[0.25, 2.0], [0.0, -1.5]]), cfg), torch.tensor([[0.5, 1.0],
-                                                                             [0.0, -0.25]])
+        to_unit(torch.tensor([[0.25, 2.0], [0.0, -1.5]]), cfg),
+        torch.tensor([[0.5, 2.0 / 6.0], [0.0, -0.25]]),
     )
     one_sided = SimConfig(min_accel_mps2=1.0, max_accel_mps2=3.0)  # affine: unit 0 = midpoint
     torch.testing.assert_close(to_env(torch.zeros(1, 2), one_sided), torch.tensor([[0.0, 2.0]]))
@@ -41,7 +45,20 @@ def test_unit_zero_is_the_zero_action() -> None:
     u = torch.linspace(-1, 1, 101)[:, None].expand(101, 2)
     env = to_env(u)
     assert (env[1:] >= env[:-1]).all()  # monotone on both axes
-    torch.testing.assert_close(to_unit(env), u)
+    torch.testing.assert_close(to_unit(env)[:, 0], u[:, 0])
+    reach = u[:, 1] <= 0.5  # accel: unit 0.5 .. 1 all give the +4 m/s^2 bound
+    torch.testing.assert_close(to_unit(env)[reach, 1], u[reach, 1])
+    assert (env[~reach, 1] == 4.0).all()
+
+
+def test_unit_scale_is_the_same_on_both_sides_of_zero() -> None:
+    """Symmetric exploration: +-u give +-the same steer and acceleration (inside the bounds), so
+    zero-mean unit noise is zero-mean in rad and m/s^2."""
+    u = torch.linspace(0, 0.5, 11)[:, None].expand(11, 2)
+    torch.testing.assert_close(to_env(-u), -to_env(u))
+    torch.testing.assert_close(to_env(u)[:, 1], 8.0 * u[:, 1])
+    noise = torch.randn(200_000, 2, generator=torch.Generator().manual_seed(0)) * 0.2
+    assert to_env(noise)[:, 1].mean().abs() < 0.02  # m/s^2 (2.5 sigma of the sample mean: 0.016)
 
 
 def test_grid_has_217_classes_with_endpoints() -> None:
@@ -71,3 +88,19 @@ def test_grid_round_trips() -> None:
     assert ((back - inside).abs() <= half_bin).all()  # nearest bin of the clipped action
     assert (back[:, 0].abs() <= 0.6 + 1e-6).all()
     assert ((back[:, 1] >= -8.0) & (back[:, 1] <= 4.0)).all()
+
+
+def test_zero_mean_unit_noise_keeps_the_log_speed(sim_ds: Path) -> None:
+    """On calm logs, a policy whose unit actions are zero-mean noise (sigma 0.25, about SAC's
+    early exploration) keeps the ego's mean speed within 10 % of the log's (the map with -8 below
+    0 and +4 above slowed it by about 25 % at sigma 0.22)."""
+    scene = load_scenes(sim_ds, "train")
+    gen = torch.Generator().manual_seed(0)
+    sim = Simulator(scene)
+    sim.reset(with_obs=False)
+    speeds = []
+    for _ in range(scene.num_steps):
+        unit = (0.25 * torch.randn(scene.batch_size, 2, generator=gen)).clamp(-1.0, 1.0)
+        speeds.append(sim.step(to_env(unit), with_obs=False).ego[:, 3])
+    logged = float(scene.ego_log[:, 1:, 3].mean())
+    assert abs(float(torch.stack(speeds).mean()) / logged - 1.0) < 0.10

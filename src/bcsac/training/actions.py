@@ -1,10 +1,14 @@
 """Action spaces of the learned policies, over the simulator's action bounds (:class:`SimConfig`).
 
-- unit actions: the actor's tanh output in [-1, 1]^2, mapped onto
-  [-max_steer_rad, max_steer_rad] x [min_accel_mps2, max_accel_mps2] linearly on each side of
-  zero (unit -1 / 0 / 1 is the lower bound / 0 / the upper bound), so unit 0 is steer 0 and
-  accel 0: an untrained actor, whose mean is near 0, keeps its speed instead of braking at
-  (min + max) / 2 = -2 m/s^2. Bounds that do not straddle 0 are mapped affinely;
+- unit actions: the actor's tanh output in [-1, 1]^2, mapped onto the env actions by one
+  *symmetric* linear scale per axis, ``env = clip(u * max(|lo|, |hi|), lo, hi)``: steer
+  u * 0.6 rad, accel u * 8 m/s^2 clipped to [-8, 4] (unit -1 is the strongest braking, unit 0.5
+  and above the strongest acceleration). Unit 0 is steer 0 and accel 0, so an untrained actor
+  whose mean is near 0 keeps its speed, and exploration noise that is zero-mean in unit space is
+  zero-mean in m/s^2 too, except where it is clipped at +4 m/s^2 (a map with a different scale on
+  each side, -8 below 0 and +4 above, made zero-mean noise brake on average: 16-42 % of noisy
+  steps reversed before the bicycle stopped at 0). Bounds that do not straddle 0 are mapped
+  affinely;
 - :class:`ActionGrid`: the BC baseline's 31 x 7 = 217 discrete actions, evenly spaced over the
   same bounds including the endpoints, indexed steer-major (``index = steer_bin * 7 + accel_bin``).
 
@@ -27,29 +31,29 @@ ACTION_DIM = 2
 """(steer, accel)."""
 
 
-def _scales(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(2,) centre, (2,) scale below it and (2,) scale above it of each axis: 0 and the bounds'
-    magnitudes when they straddle 0, else the midpoint and the half range on both sides."""
+def _scales(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(2,) centre and (2,) scale of each axis: 0 and the larger bound magnitude when the bounds
+    straddle 0, else the midpoint and the half range."""
     straddle = (lo <= 0) & (hi >= 0) & (lo < hi)
     mid = torch.where(straddle, torch.zeros_like(lo), 0.5 * (lo + hi))
-    return mid, mid - lo, hi - mid
+    scale = torch.where(straddle, torch.maximum(-lo, hi), 0.5 * (hi - lo))
+    return mid, scale
 
 
 def to_unit(env_actions: torch.Tensor, cfg: SimConfig | None = None) -> torch.Tensor:
-    """(..., 2) env actions -> (..., 2) unit actions in [-1, 1] (clipped to the bounds first, as
-    the simulator clips them)."""
+    """(..., 2) env actions -> (..., 2) unit actions (clipped to the bounds first, as the
+    simulator clips them): in [-1, 0.5] for the default acceleration, [-1, 1] for steer."""
     lo, hi = action_bounds(cfg or SimConfig(), env_actions)
-    mid, below, above = _scales(lo, hi)
-    d = env_actions - mid
-    return torch.where(d < 0, d / below, d / above).clamp(-1.0, 1.0)
+    mid, scale = _scales(lo, hi)
+    return (torch.minimum(torch.maximum(env_actions, lo), hi) - mid) / scale
 
 
 def to_env(unit_actions: torch.Tensor, cfg: SimConfig | None = None) -> torch.Tensor:
-    """(..., 2) unit actions (clipped to [-1, 1]) -> (..., 2) env actions within the bounds."""
+    """(..., 2) unit actions -> (..., 2) env actions within the bounds (``to_env(to_unit(a)) ==
+    a`` for actions within the bounds)."""
     lo, hi = action_bounds(cfg or SimConfig(), unit_actions)
-    mid, below, above = _scales(lo, hi)
-    u = unit_actions.clamp(-1.0, 1.0)
-    return mid + torch.where(u < 0, u * below, u * above)
+    mid, scale = _scales(lo, hi)
+    return torch.minimum(torch.maximum(mid + unit_actions * scale, lo), hi)
 
 
 @dataclass(frozen=True)
