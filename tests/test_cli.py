@@ -170,11 +170,26 @@ def test_infer_actions_bad_options_exit_2(ingested: Path, tmp_path: Path) -> Non
 
 SUMMARY_KEYS = {
     "episodes",
-    "failure_pct",
-    "collision_pct",
-    "offroad_pct",
-    "near_miss_pct",
+    *(
+        f"{event}{suffix}"
+        for event in (
+            "failure",
+            "collision",
+            "at_fault",
+            "rear_ended",
+            "offroad",
+            "red_light",
+            "near_miss",
+            "expert_static_moved",
+        )
+        for suffix in ("_pct", "_pct_lo", "_pct_hi", "_count")
+    ),
     "progress_ratio_mean",
+    "progress_ratio_segments",
+    "progress_total_ratio",
+    "progress_m_sum",
+    "expert_progress_m_sum",
+    "expert_static",
 }
 
 
@@ -204,13 +219,22 @@ def _simulate_json(*args: str) -> dict:
 def test_simulate_table_has_every_policy_and_the_log(sim_ds: Path) -> None:
     result = runner.invoke(app, ["simulate", str(sim_ds)])
     assert result.exit_code == 0, result.output
-    out = result.stdout  # 80 columns: long headers and "log (as recorded)" wrap
-    for label in ("expert", "const-vel", "idm", "log (as", "recorded)", "failure", "near-miss"):
-        assert label in out, label
-    assert "progress" in out and "episodes" in out and "(train, 4 segments)" in out
-    rows = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.strip()}
-    assert rows["expert"][-1] == "4" and rows["log"][-1] == "4"  # episodes
-    assert rows["log"][1:3] == ["0.0", "0.0"]  # the log as recorded neither fails nor collides
+    out = result.stdout  # 80 columns: one column per policy, then the log
+    header = next(line for line in out.splitlines() if line.split()[:1] == ["metric"])
+    assert header.split() == ["metric", "expert", "const-vel", "idm", "log", "(as", "recorded)"]
+    assert "progress" in out and "(train, 4 segments)" in out and "95 % Wilson" in out
+    table = [(" ".join(r[:-4]), r[-4:]) for r in map(str.split, out.splitlines()) if len(r) > 4]
+    labels = [label for label, _ in table]
+    first = labels.index("failure %")
+    assert [label for label in labels if label.endswith("%")][0] == "failure %"  # the paper's
+    assert labels[first + 1] == "95 % interval"
+    for label in ("at-fault collision %", "rear-ended %", "red-light running %", "near-miss %"):
+        assert label in labels, label
+    cells = dict(table)
+    assert cells["episodes"] == ["4"] * 4
+    assert cells["failure %"][-1] == "0.0" and cells["collision %"][-1] == "0.0"  # the log
+    # 0 of 4 failures: the Wilson interval is 0 to z^2 / (4 + z^2) = 49.0 %
+    assert table[first + 1][1][-1] == "0.0–49.0"
 
 
 def test_simulate_json_and_repeated_policy(sim_ds: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -424,7 +425,9 @@ DeviceOpt = Annotated[
 PoliciesOpt = Annotated[
     list[str] | None,
     typer.Option(
-        "--policy", "-p", help="expert, const-vel or idm (repeatable; default: all three)."
+        "--policy",
+        "-p",
+        help="expert, const-vel, idm or tracker (repeatable; default: expert, const-vel, idm).",
     ),
 ]
 BucketOpt = Annotated[
@@ -438,13 +441,50 @@ ThreadsOpt = Annotated[
     int | None,
     typer.Option("--threads", help="torch CPU threads (default 1 unless OMP_NUM_THREADS)."),
 ]
-_SUMMARY_COLUMNS = (
-    ("failure_pct", "failure %"),
-    ("collision_pct", "collision %"),
-    ("offroad_pct", "off-road %"),
-    ("near_miss_pct", "near-miss %"),
-    ("progress_ratio_mean", "route progress ratio"),
+_SUMMARY_RATES = (
+    ("failure", "failure %"),
+    ("collision", "collision %"),
+    ("at_fault", "at-fault collision %"),
+    ("rear_ended", "rear-ended %"),
+    ("offroad", "off-road %"),
+    ("red_light", "red-light running %"),
+    ("near_miss", "near-miss %"),
 )
+"""Rates of :func:`bcsac.sim.metrics.summarize` in the summary tables (key, row label), the
+paper's failure first; each row is followed by its 95 % Wilson interval."""
+_SUMMARY_PROGRESS = (
+    ("progress_ratio_mean", "progress ratio, mean"),
+    ("progress_total_ratio", "progress ratio, total"),
+    ("expert_static", "expert-static segments"),
+)
+_CI_LABEL = "  95 % interval"
+_CAPTION = "% of segments; intervals: 95 % Wilson over segments"
+
+
+def _number(value: Any, digits: int) -> str | None:
+    """``value`` with ``digits`` decimals, None when missing or NaN."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return None
+    return f"{value:.{digits}f}"
+
+
+def _summary_rows(summaries: list[dict[str, Any]]) -> list[list[str]]:
+    """Rows (label, one cell per summary) of the rates, each with its 95 % interval row, then
+    the route-progress figures and the policy-moved share of expert-static segments."""
+
+    def rate_rows(key: str, label: str) -> list[list[str]]:
+        values = [_number(s.get(f"{key}_pct"), 1) or "n/a" for s in summaries]
+        spans = []
+        for s in summaries:
+            lo, hi = _number(s.get(f"{key}_pct_lo"), 1), _number(s.get(f"{key}_pct_hi"), 1)
+            spans.append("n/a" if lo is None or hi is None else f"{lo}–{hi}")
+        return [[label, *values], [_CI_LABEL, *spans]]
+
+    rows = [row for key, label in _SUMMARY_RATES for row in rate_rows(key, label)]
+    for key, label in _SUMMARY_PROGRESS:
+        digits = 0 if key == "expert_static" else 3
+        rows.append([label, *(_number(s.get(key), digits) or "n/a" for s in summaries)])
+    return rows + rate_rows("expert_static_moved", "  of which moved %")
 
 
 @app.command(epilog=_fields_epilog(_sim_config_cls()))
@@ -498,20 +538,14 @@ def simulate(
 
 def _print_sim_summary(report: dict[str, Any]) -> None:
     title = f"simulate {report['ds']} ({report['split']}, {report['segments']} segments)"
-    table = Table(title=title, box=box.SIMPLE_HEAD)  # fits 80 columns
-    table.add_column("policy", min_width=9)
-    for _, label in _SUMMARY_COLUMNS:
-        table.add_column(label, justify="right")
-    table.add_column("episodes", justify="right")
-    for name, summary in report["summaries"].items():
-        if name == "log":
-            table.add_section()
-        cells = [
-            f"{summary[key]:.3f}" if key == "progress_ratio_mean" else f"{summary[key]:.1f}"
-            for key, _ in _SUMMARY_COLUMNS
-        ]
-        label = "log (as recorded)" if name == "log" else name
-        table.add_row(label, *cells, str(int(summary["episodes"])))
+    table = Table(title=title, caption=_CAPTION, box=box.SIMPLE_HEAD)  # 80 columns: 4 policies
+    table.add_column("metric")
+    summaries = list(report["summaries"].items())
+    for name, _ in summaries:
+        table.add_column("log (as recorded)" if name == "log" else name, justify="right")
+    for row in _summary_rows([s for _, s in summaries]):
+        table.add_row(*row)
+    table.add_row("episodes", *(str(int(s["episodes"])) for _, s in summaries))
     out_console.print(table)
 
 
@@ -521,7 +555,7 @@ def render(
     segment_id: Annotated[str, typer.Argument(help="The segment to simulate and draw.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="scene.png (a figure) or scene.gif.")],
     policy: Annotated[
-        str, typer.Option("--policy", "-p", help="expert, const-vel or idm.")
+        str, typer.Option("--policy", "-p", help="expert, const-vel, idm or tracker.")
     ] = "idm",
     split: Annotated[
         str | None, typer.Option("--split", help="train or test (default: found).")
@@ -946,18 +980,17 @@ def evaluate_cmd(
 
 
 def _print_eval(result: dict[str, Any], run: Path) -> None:
-    table = Table(title=f"bcsac evaluate {run} ({result.get('split')})", box=box.SIMPLE_HEAD)
-    table.add_column("slice")
-    table.add_column("who")
-    for _, label in _SUMMARY_COLUMNS:
-        table.add_column(label, justify="right")
-    table.add_column("segments", justify="right")
-    for name, block in result.get("slices", {}).items():
-        for who in ("policy", "log"):
-            s = block.get(who) or {}
-            cells = [_fmt(s.get(k)) for k, _ in _SUMMARY_COLUMNS]
-            table.add_row(name, who, *cells, str(block.get("segments", "")))
-    out_console.print(table)
+    slices = result.get("slices", {})
+    for who, label in (("policy", "policy"), ("log", "log (as recorded)")):
+        title = f"bcsac evaluate {run} ({result.get('split')}): {label}"
+        table = Table(title=title, caption=_CAPTION, box=box.SIMPLE_HEAD)
+        table.add_column(who)
+        for name in slices:
+            table.add_column(name, justify="right")
+        for row in _summary_rows([block.get(who) or {} for block in slices.values()]):
+            table.add_row(*row)
+        table.add_row("segments", *(str(block.get("segments", "")) for block in slices.values()))
+        out_console.print(table)
 
 
 @app.command("report")

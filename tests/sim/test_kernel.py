@@ -32,6 +32,7 @@ def test_fast_metrics_equal_the_reference_on_synthetic_scenes(
             fast = evaluate_pose(train_scene, t, pose, cfg)
             ref = evaluate_pose_reference(train_scene, t, pose, cfg)
             assert torch.equal(fast.collision, ref.collision)
+            assert torch.equal(fast.rear_collision, ref.rear_collision)
             assert torch.equal(fast.offroad, ref.offroad)
             assert torch.equal(fast.near_miss, ref.near_miss)
             finite = torch.isfinite(ref.min_distance_m)
@@ -73,4 +74,48 @@ def test_fast_metrics_see_collisions(train_scene: Scene) -> None:
     fast = evaluate_pose(train_scene, t, pose, cfg)
     ref = evaluate_pose_reference(train_scene, t, pose, cfg)
     assert fast.collision.all() and ref.collision.all()
+    assert torch.equal(fast.rear_collision, ref.rear_collision)
     assert (fast.min_distance_m == 0).all()
+
+
+@pytest.mark.parametrize(
+    "ahead, side, turn_rad, rear",
+    [
+        ((1.0, -1.0), (0.0, 0.0), 0.0, True),  # the agent's nose 1 m into the ego's tail
+        ((-1.0, 1.0), (0.0, 0.0), 0.0, False),  # the ego's nose 1 m into the agent's tail
+        ((0.0, 0.0), (1.0, -1.0), 0.0, False),  # side by side, 1 m overlap: beside
+        ((1.0, -1.5), (0.0, 0.8), 0.3, True),  # from behind, offset and turned: still rear
+    ],
+)
+def test_fast_rear_collision_equals_the_reference(
+    train_scene: Scene,
+    ahead: tuple[float, float],
+    side: tuple[float, float],
+    turn_rad: float,
+    rear: bool,
+) -> None:
+    """Egos put in contact with an agent from behind, in front and beside: the rear sector of the
+    fast path and of the reference agree, and with the geometry. The ego centre is ``ahead[0] *
+    (half lengths) + ahead[1]`` ahead of the agent's and ``side[0] * (half widths) + side[1]``
+    to its left, in the agent's frame."""
+    t, scene = 50, train_scene
+    first = scene.agent_valid[:, :, t].float().argmax(dim=1)
+    rows = torch.arange(scene.batch_size)
+    heading = scene.agent_heading[rows, first, t]
+    half = 0.5 * (scene.agent_size[rows, first] + scene.ego_size)  # (B, 2)
+    u = ahead[0] * half[:, 0] + ahead[1]
+    v = side[0] * half[:, 1] + side[1]
+    cos_h, sin_h = heading.cos(), heading.sin()
+    xy = scene.agent_xy[rows, first, t] + torch.stack(
+        [cos_h * u - sin_h * v, sin_h * u + cos_h * v], -1
+    )
+    pose = torch.cat([xy, (heading + turn_rad)[:, None]], -1)
+    cfg = SimConfig(exact_candidates=10_000)
+    fast = evaluate_pose(scene, t, pose, cfg)
+    ref = evaluate_pose_reference(scene, t, pose, cfg)
+    assert fast.collision.all() and ref.collision.all()
+    assert torch.equal(fast.rear_collision, ref.rear_collision)
+    if rear:  # another agent touching the ego as well would make it not a rear collision
+        assert ref.rear_collision.float().mean() > 0.5
+    else:
+        assert not ref.rear_collision.any()

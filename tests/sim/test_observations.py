@@ -23,6 +23,7 @@ from bcsac.sim.observations import (
     Observation,
     Observer,
     ego_cell,
+    ego_layout,
     observation_shapes,
     observe,
     observer_for,
@@ -30,7 +31,7 @@ from bcsac.sim.observations import (
 from bcsac.sim.scene import Scene
 from tests.sim.conftest import tiny_arrays
 
-CFG = ObservationConfig(num_road_points=8)
+CFG = ObservationConfig(num_road_points=8, num_route_points=16)
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -59,7 +60,7 @@ def _local(xy: np.ndarray, ego: np.ndarray) -> np.ndarray:
 
 def test_shapes_and_feature_sizes(tiny_scene: Scene) -> None:
     assert (EGO_FEATURES, AGENT_FEATURES, ROAD_FEATURES, LIGHT_FEATURES, ROUTE_FEATURES) == (
-        3,
+        31,
         12,
         9,
         6,
@@ -86,7 +87,7 @@ def test_agent_straight_ahead_for_an_ego_heading_north(tiny_scene: Scene) -> Non
     # relative velocity (3, 0) - (0, 3) in scene axes = (-3, -3) in the ego frame
     np.testing.assert_allclose([vx, vy], np.array([-3.0, -3.0]) / CFG.speed_scale_mps, atol=1e-6)
     np.testing.assert_allclose([length, width], np.array([4.0, 1.8]) / CFG.size_scale_m, 1e-6)
-    np.testing.assert_allclose(_np(o.ego[0]), np.array([3.0 / 20, 4.5 / 5, 1.9 / 5]), 1e-6)
+    np.testing.assert_allclose(_np(o.ego[0, :3]), np.array([3.0 / 20, 4.5 / 5, 1.9 / 5]), 1e-6)
 
 
 def test_invalid_agents_and_padding_are_masked(tiny_scene: Scene) -> None:
@@ -100,12 +101,16 @@ def test_invalid_agents_and_padding_are_masked(tiny_scene: Scene) -> None:
     assert _np(o.agents_mask[0]).sum() == 2
 
 
-def test_road_points_of_the_ego_cell(tiny_scene: Scene) -> None:
+def test_road_points_of_the_ego_cell_and_the_cell_ahead(tiny_scene: Scene) -> None:
     ego = _state([[3.0, 2.0, 0.3, 5.0], [1.0, 4.0, -2.0, 1.0]])
     o = observe(tiny_scene, 0, ego, CFG)
-    cell = ego_cell(tiny_scene, ego[:, :2])
+    heading = ego[:, 2]
+    ahead = ego[:, :2] + CFG.road_lookahead_m * torch.stack([heading.cos(), heading.sin()], -1)
+    cells = ego_cell(tiny_scene, ego[:, :2]), ego_cell(tiny_scene, ahead)
+    half = CFG.num_road_points // 2
     for b in range(2):
-        idx = tiny_scene.road_cells[b, cell[b]]
+        near = tiny_scene.road_cells[b, cells[0][b], : CFG.num_road_points - half]
+        idx = torch.cat([near, tiny_scene.road_cells[b, cells[1][b], :half]])
         ok = _np(idx >= 0).astype(bool)
         np.testing.assert_array_equal(_np(o.road_mask[b]).astype(bool), ok)
         pts = _np(tiny_scene.road_xy[b, idx[ok]])
@@ -116,7 +121,7 @@ def test_road_points_of_the_ego_cell(tiny_scene: Scene) -> None:
         kinds = _np(tiny_scene.road_type[b, idx[ok]]).astype(int)
         np.testing.assert_array_equal(_np(o.road[b, ok, 4:]).argmax(axis=1), kinds)
         assert not _np(o.road[b, ~ok]).any()
-    assert _np(o.road_mask[1]).sum() == 6  # segment 1 has 6 road points: padded to 8
+    assert _np(o.road_mask[1]).sum() == 8  # segment 1 has 6 road points: 4 of each cell
 
 
 def test_lights_nearest_with_state_at_the_step(tiny_scene: Scene) -> None:
@@ -232,7 +237,10 @@ def test_lights_and_road_on_synthetic_logs(train_scene: Scene) -> None:
     assert (np.diff(d, axis=1)[np.isfinite(d[:, 1:])] >= -1e-6).all()  # nearest first
     onehot = _np(o.lights[..., 2:])[_np(o.lights_mask).astype(bool)]
     np.testing.assert_allclose(onehot.sum(axis=1), 1.0)
-    assert (np.hypot(_np(o.road[..., 0]), _np(o.road[..., 1])) * 50 < 30).all()  # nearby points
+    dist_m = np.hypot(_np(o.road[..., 0]), _np(o.road[..., 1])) * 50
+    assert (dist_m < 45).all()  # around the ego and the cell 25 m ahead
+    ahead = _np(o.road[:, ObservationConfig().num_road_points // 2 :, 0]) * 50
+    assert np.median(ahead) > 10  # the second half lies ahead
 
 
 def test_scene_without_traffic_lights_observes(train_scene: Scene) -> None:
@@ -247,3 +255,89 @@ def test_scene_without_traffic_lights_observes(train_scene: Scene) -> None:
     )
     obs = observe(empty, 3, empty.ego_start)
     assert obs.lights.shape[1] == ObservationConfig().num_lights and not obs.lights_mask.any()
+
+
+# ----------------------------------------------------------------------------- the ego token (v2)
+
+
+def _ego_groups(o: Observation, cfg: ObservationConfig) -> dict[str, np.ndarray]:
+    return {k: _np(o.ego[:, v]) for k, v in ego_layout(cfg).items()}
+
+
+def test_ego_token_route_lead_and_history_by_hand(tiny_scene: Scene) -> None:
+    """Segment 0: ego at (5.3, 0.4) heading +x at 5 m/s; the route runs along y = 0; agent 1
+    (4 x 1.8 m, 3 m/s) is at (12, 1); a pedestrian at (8, -6) is outside the corridor."""
+    ego = _state([[5.3, 0.4, 0.0, 5.0], [0.0, 0.0, np.pi / 2, 0.0]])
+    g = _ego_groups(observe(tiny_scene, 0, ego, CFG), CFG)
+    assert g["base"].shape[1] + g["history"].shape[1] + g["route"].shape[1] == 3 + 9 + 9
+    np.testing.assert_allclose(g["route"][0, :3], [0.4 / 5, 1.0, 0.0], atol=1e-6)
+    # the route 10 / 25 / 50 m on from the projection (s = 5.3): route points at s = 16, 32, 50
+    probes = np.array([[10.7, -0.4], [26.7, -0.4], [44.7, -0.4]]) / 50
+    np.testing.assert_allclose(g["route"][0, 3:], probes.ravel(), atol=1e-5)
+    # lead: gap 6.7 - (4.5 + 4) / 2 m, its speed 3 m/s, closing at 2 m/s
+    np.testing.assert_allclose(g["lead"][0], [1.0, 2.45 / 50, 3.0 / 20, 2.0 / 20], atol=1e-6)
+    # constant-speed backfill: 0.5, 1, 1.5 s ago the ego was 2.5, 5, 7.5 m behind, at 5 m/s
+    hist = np.array([[-0.25, 0.0, 0.25], [-0.5, 0.0, 0.25], [-0.75, 0.0, 0.25]])
+    np.testing.assert_allclose(g["history"][0], hist.ravel(), atol=1e-6)
+    # no light on the route (light 0 is 5 m beside it, light 1 behind): the horizon, no state
+    np.testing.assert_allclose(g["light"][0], [0.0, 60 / 50, 0, 0, 0, 0], atol=1e-6)
+
+
+def test_light_on_the_route_with_its_distance_and_state(tiny_scene: Scene) -> None:
+    from dataclasses import replace
+
+    moved = tiny_scene.light_xy.clone()
+    moved[0, 0] = torch.tensor([30.0, 0.5])  # onto the route, 30 m along it
+    scene = replace(tiny_scene, light_xy=moved)
+    ego = _state([[5.3, 0.4, 0.0, 5.0], [0.0, 0.0, np.pi / 2, 0.0]])
+    for t, state in ((2, LightState.RED), (7, LightState.GREEN)):
+        light = _ego_groups(observe(scene, t, ego, CFG), CFG)["light"]
+        expected = np.r_[1.0, 24.7 / 50, np.eye(4)[state]]
+        np.testing.assert_allclose(light[0], expected, atol=1e-5)
+    beyond = _ego_groups(observe(scene, 2, _state([[31.0, 0.0, 0.0, 5.0]] * 2), CFG), CFG)
+    assert beyond["light"][0, 0] == 0  # passed it
+
+
+def test_history_is_the_simulated_past_in_the_current_frame(tiny_scene: Scene) -> None:
+    from bcsac.sim.env import Simulator
+
+    sim = Simulator(tiny_scene, obs_cfg=CFG)
+    sim.reset()
+    states = [sim.ego.clone()]
+    for t in range(8):
+        steer = 0.3 if t % 2 else -0.1
+        sim.step(torch.tensor([[steer, -1.0], [0.2, 1.0]]), with_obs=False)
+        states.append(sim.ego.clone())
+    hist = _ego_groups(sim.observe(), CFG)["history"].reshape(2, 3, 3)
+    now = _np(states[-1])
+    for b in range(2):
+        for k, back in enumerate((5, 10, 15)):
+            past = _np(states[8 - back][b]) if back <= 8 else None
+            if past is None:  # before step 0: constant-speed backfill from the start
+                start = _np(states[0][b])
+                dist = start[3] * (back - 8) * 0.1
+                past = start - np.r_[dist * np.cos(start[2]), dist * np.sin(start[2]), 0, 0]
+            np.testing.assert_allclose(hist[b, k, :2], _local(past[None, :2], now[b])[0] / 10, 1e-5)
+            np.testing.assert_allclose(hist[b, k, 2], past[3] / 20, atol=1e-6)
+
+
+def test_lead_matches_brute_force_on_synthetic_logs(train_scene: Scene) -> None:
+    cfg = ObservationConfig(num_agents=train_scene.agent_xy.shape[1])  # every agent is observed
+    for t in (10, 80):
+        ego = train_scene.ego_log[:, t]
+        lead = _ego_groups(observe(train_scene, t, ego, cfg), cfg)["lead"]
+        e = _np(ego)
+        for b in range(train_scene.batch_size):
+            ok = _np(train_scene.agent_valid[b, :, t]).astype(bool)
+            rel = _local(_np(train_scene.agent_xy[b, :, t])[ok], e[b])
+            size = _np(train_scene.agent_size[b])[ok]
+            corridor = (rel[:, 0] > 0) & (np.abs(rel[:, 1]) < 1.5 + size[:, 1] / 2)
+            gap = np.maximum(rel[:, 0] - (_np(train_scene.ego_size[b, 0]) + size[:, 0]) / 2, 0)
+            gap = np.where(corridor, gap, np.inf)
+            if gap.min() >= 60:
+                np.testing.assert_allclose(lead[b, :2], [0.0, 1.2], atol=1e-6)
+                continue
+            i = gap.argmin()
+            v = _np(train_scene.agent_vel[b, :, t])[ok][i]
+            speed = v[0] * np.cos(e[b, 2]) + v[1] * np.sin(e[b, 2])
+            np.testing.assert_allclose(lead[b, :3], [1.0, gap[i] / 50, speed / 20], atol=2e-5)

@@ -19,7 +19,12 @@ def step(min_distance: list[float], edge_distance: list[float]) -> StepMetrics:
     d = torch.tensor(min_distance, dtype=F64)
     e = torch.tensor(edge_distance, dtype=F64)
     return StepMetrics(
-        collision=d == 0.0, min_distance_m=d, near_miss=d < 1.0, offroad=e > 0.0, edge_distance_m=e
+        collision=d == 0.0,
+        min_distance_m=d,
+        near_miss=d < 1.0,
+        offroad=e > 0.0,
+        edge_distance_m=e,
+        rear_collision=d < 0.0,
     )
 
 
@@ -78,7 +83,7 @@ def test_binary_reward() -> None:
 @pytest.mark.parametrize("device, dtype", [("cpu", torch.float32), ("meta", F64)])
 def test_device_and_dtype_follow_the_inputs(device: str, dtype: torch.dtype) -> None:
     z = torch.zeros(3, dtype=dtype, device=device)
-    s = StepMetrics(z == 0, z, z == 0, z > 0, z)
+    s = StepMetrics(z == 0, z, z == 0, z > 0, z, z < 0)
     for cfg in (RewardConfig(), RewardConfig(binary=True, progress_weight=0.1)):
         r = reward(s, z, cfg)
         assert r.device.type == device and r.dtype == dtype and r.shape == (3,)

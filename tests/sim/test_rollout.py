@@ -3,6 +3,8 @@ logs with and without designed hazards."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -11,6 +13,7 @@ import torch
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.pipeline import ingest
 from bcsac.inverse_dynamics.pipeline import infer_actions
+from bcsac.schema import LightState
 from bcsac.sim.build import load_scenes
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import Simulator, route_position
@@ -141,4 +144,80 @@ def test_simulate_split_batches_give_the_same_summary(hazard_ds: Path) -> None:
     policies = [ConstVelPolicy()]
     whole = simulate_split(hazard_ds, policies, "train", batch_size=256)
     parts = simulate_split(hazard_ds, policies, "train", batch_size=4, sim_cfg=SimConfig())
-    assert whole == parts
+    assert list(whole) == list(parts)
+    for name, summary in whole.items():  # NaN (a share of no segments) != NaN: compare as NaN
+        assert summary.keys() == parts[name].keys()
+        for key, value in summary.items():
+            assert value == parts[name][key] or (math.isnan(value) and math.isnan(parts[name][key]))
+
+
+# ----------------------------------------------------------------------------- what happened
+
+
+def _replace(scene: Scene, **values: torch.Tensor) -> Scene:
+    return dataclasses.replace(scene, **values)
+
+
+def _with_light(scene: Scene, xy: torch.Tensor, state: LightState) -> Scene:
+    """``scene`` with one more light at ``xy`` (B, 2), in ``state`` at every step."""
+    b, _, k = scene.light_state.shape
+    return _replace(
+        scene,
+        light_xy=torch.cat([scene.light_xy, xy[:, None].to(scene.light_xy.dtype)], 1),
+        light_state=torch.cat([scene.light_state, torch.full((b, 1, k), int(state))], 1),
+        light_valid=torch.cat([scene.light_valid, torch.ones(b, 1, dtype=torch.bool)], 1),
+    )
+
+
+def test_red_light_running_of_the_logged_ego(train_scene: Scene) -> None:
+    """A light put on the logged path between steps 50 and 51 (every logged ego drives past that
+    point, some after waiting there): the log runs it when it is red; not when green, nor when
+    the light is 3.5 m to the side (the next lane, off the route)."""
+    scene, t = train_scene, 50
+    a, b = scene.ego_log[:, t, :2], scene.ego_log[:, t + 1, :2]
+    assert not log_episode(scene).ran_red_light.any()
+    mid = 0.5 * (a + b)
+    red = log_episode(_with_light(scene, mid, LightState.RED))
+    assert red.ran_red_light.all()
+    assert not red.failure.any()  # running a red light is not a failure (SPEC's definition)
+    assert not log_episode(_with_light(scene, mid, LightState.GREEN)).ran_red_light.any()
+    h = scene.ego_log[:, t, 2]
+    beside = mid + 3.5 * torch.stack([-h.sin(), h.cos()], -1)
+    assert not log_episode(_with_light(scene, beside, LightState.RED)).ran_red_light.any()
+    expert = run_episodes(_with_light(scene, mid, LightState.RED), ExpertPolicy())
+    assert expert.episode.ran_red_light.all()  # the replay drives the same path
+
+
+def _follower(scene: Scene, offset_m: float, from_t: int = 30) -> Scene:
+    """Agent slot 0 becomes a 4.5 x 2 m car that drives the ego's logged path ``offset_m`` ahead
+    of it (negative: behind), 0.5 m into the ego box, from step ``from_t`` on."""
+    ego = scene.ego_log
+    reach = 0.5 * (4.5 + scene.ego_size[:, 0]) - 0.5
+    along = (offset_m * reach)[:, None]
+    h = ego[..., 2]
+    xy = ego[..., :2] + along[..., None] * torch.stack([h.cos(), h.sin()], -1)
+    valid = torch.arange(ego.shape[1]) >= from_t
+    fields = {
+        "agent_xy": scene.agent_xy.clone(),
+        "agent_heading": scene.agent_heading.clone(),
+        "agent_valid": scene.agent_valid.clone(),
+        "agent_size": scene.agent_size.clone(),
+    }
+    fields["agent_xy"][:, 0] = xy
+    fields["agent_heading"][:, 0] = h
+    fields["agent_valid"][:, 0] = valid
+    fields["agent_size"][:, 0] = torch.tensor([4.5, 2.0])
+    return _replace(scene, **fields)
+
+
+def test_rear_ended_is_not_at_fault(train_scene: Scene) -> None:
+    forward = (train_scene.ego_log[:, 30, 3] >= 0).all()
+    assert forward
+    behind = log_episode(_follower(train_scene, -1.0))
+    assert behind.collision.all() and behind.rear_ended.all()
+    assert not behind.at_fault_collision.any() and behind.failure.all()
+    ahead = log_episode(_follower(train_scene, 1.0))
+    assert ahead.collision.all() and ahead.at_fault_collision.all() and not ahead.rear_ended.any()
+    assert torch.equal(ahead.first_failure_step, torch.full_like(ahead.first_failure_step, 29))
+    replay = run_episodes(_follower(train_scene, -1.0), ExpertPolicy()).episode
+    assert replay.rear_ended.all() and not replay.at_fault_collision.any()

@@ -4,6 +4,7 @@ against ``simulate_split`` and ``log_episode`` on the same segments."""
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,12 +18,19 @@ from bcsac.config import to_dict
 from bcsac.difficulty.pipeline import STAGE_SCORE, bucket, publish_table
 from bcsac.schema import DIFFICULTY_SCHEMA
 from bcsac.sim.build import load_scenes
-from bcsac.sim.config import SimConfig
-from bcsac.sim.metrics import summarize
+from bcsac.sim.config import ObservationConfig, SimConfig
+from bcsac.sim.metrics import summarize, wilson_interval
 from bcsac.sim.pipeline import cpu_threads
 from bcsac.sim.rollout import log_episode, simulate_split
 from bcsac.sim.selection import bucket_members, split_segment_ids
-from bcsac.training.checkpoint import load_policy, policy_network, save_checkpoint, write_run
+from bcsac.training.checkpoint import (
+    load_policy,
+    policy_network,
+    read_run,
+    run_config,
+    save_checkpoint,
+    write_run,
+)
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
 from bcsac.training.evaluate import (
     ACTION_BINS,
@@ -40,7 +48,7 @@ TRAIN_SCORES = (1.0, 2.0, 3.0, 4.0)
 TEST_SCORES = (3.5, 0.5)
 """Test segment 0 is in top50 only (thresholds 4, 4, 3 for top1, top10, top50); top1 and top10
 hold no test segment."""
-RATES = ("failure_pct", "collision_pct", "offroad_pct", "near_miss_pct", "progress_ratio_mean")
+EVENTS = ("failure", "collision", "at_fault", "rear_ended", "offroad", "red_light", "near_miss")
 
 
 @pytest.fixture(autouse=True)
@@ -86,8 +94,9 @@ def evaluated(bucketed_ds: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
         return run, evaluate(run, batch_size=1)
 
 
-def _rates(summary: dict[str, float]) -> dict[str, float]:
-    return {k: summary[k] for k in RATES}
+def _rates(summary: dict[str, float]) -> dict[str, float | None]:
+    """A summary as ``eval.json`` keeps it: without ``episodes``, NaN as None."""
+    return {k: None if math.isnan(v) else v for k, v in summary.items() if k != "episodes"}
 
 
 def test_slices_match_bucket_members_and_simulation(
@@ -111,6 +120,29 @@ def test_slices_match_bucket_members_and_simulation(
     assert slices["top50"]["policy"] == _rates(ref50["bc-sac"])
     assert slices["top50"]["log"] == _rates(ref50["log"])
     assert result["checkpoint_step"] == 0 and result["algo"] == "bc-sac" and result["seed"] == 3
+
+
+def test_rates_carry_counts_and_wilson_intervals(evaluated: tuple[Path, dict]) -> None:
+    _, result = evaluated
+    for name, entry in result["slices"].items():
+        n = entry["segments"]
+        for who in ("policy", "log"):
+            rates = entry[who]
+            assert list(rates)[0] == "failure_pct"  # the paper's rate first
+            if n == 0:
+                assert all(v is None for v in rates.values())
+                continue
+            for event in EVENTS:
+                count = rates[f"{event}_count"]
+                assert count == int(count) and 0 <= count <= n, (name, who, event)
+                lo, hi = wilson_interval(count, n)
+                assert rates[f"{event}_pct"] == pytest.approx(100.0 * count / n)
+                assert (rates[f"{event}_pct_lo"], rates[f"{event}_pct_hi"]) == pytest.approx(
+                    (100.0 * lo, 100.0 * hi)
+                )
+            assert rates["collision_count"] == rates["at_fault_count"] + rates["rear_ended_count"]
+    log = result["slices"]["all"]["log"]
+    assert log["progress_total_ratio"] == 1.0 and log["progress_m_sum"] > 0
 
 
 def test_action_histograms_count_every_step(
@@ -211,7 +243,9 @@ def test_cuda_matches_cpu(evaluated: tuple[Path, dict], tmp_path: Path) -> None:
     assert gpu["device"] == "cuda"
     for name, entry in cpu["slices"].items():
         assert gpu["slices"][name]["segments"] == entry["segments"]
-        assert gpu["slices"][name]["log"]["failure_pct"] == entry["log"]["failure_pct"]
+        for event in EVENTS:
+            key = f"{event}_count"
+            assert gpu["slices"][name]["log"][key] == entry["log"][key], (name, key)
         for key in ("policy", "log"):
             if entry[key]["progress_ratio_mean"] is not None:
                 assert gpu["slices"][name][key]["progress_ratio_mean"] == pytest.approx(
@@ -219,3 +253,27 @@ def test_cuda_matches_cpu(evaluated: tuple[Path, dict], tmp_path: Path) -> None:
                 )
     assert gpu["actions"]["policy"]["steps"] == cpu["actions"]["policy"]["steps"]
     assert gpu["actions"]["log"] == cpu["actions"]["log"]
+
+
+def test_evaluate_observes_as_the_run_was_trained(bucketed_ds: Path, tmp_path: Path) -> None:
+    """The run's ObservationConfig (not the default) drives the policy: a network built for 8
+    route points and one past state would fail on the default observation's shapes."""
+    obs = ObservationConfig(num_route_points=8, history_steps=1, num_agents=4)
+    cfg = TrainConfig(algo="bc", network=TINY_NET, observation=obs)
+    run = tmp_path / "run"
+    write_run(run, {"dataset": str(bucketed_ds), "config": to_dict(cfg), "status": "done",
+                    "step": 0})
+    save_checkpoint(run, 0, {"policy": policy_network(cfg).state_dict()})
+    result = evaluate(run, on=("all",), batch_size=2)
+    assert result["slices"]["all"]["segments"] == 2
+    assert run_config(read_run(run)).observation == obs
+
+
+def test_a_run_of_observation_layout_1_is_refused(sim_ds: Path, tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run", sim_ds)
+    info = json.loads((run / "run.json").read_text())
+    del info["config"]["observation"]
+    info["version"] = 1
+    (run / "run.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="observation layout 1"):
+        evaluate(run, on=("all",))

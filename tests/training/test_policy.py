@@ -72,6 +72,8 @@ def test_bc_policy_takes_the_argmax_grid_action(tiny_scene: Scene) -> None:
         last.bias[15 * 7 + 5] = 10.0  # steer 0 rad, accel 2 m/s^2
     rollout = run_episodes(tiny_scene, NetworkPolicy(net, name="bc"), obs_cfg=OBS_CFG)
     speed = rollout.ego[:, :, 3]
-    torch.testing.assert_close(
-        speed[:, -1] - speed[:, 0], torch.full((2,), 2.0 * tiny_scene.num_steps * tiny_scene.dt_s)
-    )
+    n, dt = tiny_scene.num_steps, tiny_scene.dt_s
+    torch.testing.assert_close(speed[0, -1] - speed[0, 0], torch.tensor(2.0 * n * dt))
+    # segment 1 starts reversing: the first step stops it (no reversing), then it speeds up
+    assert speed[1, 0] < 0 and speed[1, 1] == 0
+    torch.testing.assert_close(speed[1, -1], torch.tensor(2.0 * (n - 1) * dt))

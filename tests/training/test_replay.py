@@ -96,7 +96,7 @@ def test_sampling_is_seeded_and_resumable() -> None:
 
 
 def test_bytes_per_transition_default() -> None:
-    assert 7_000 < ReplayBuffer.bytes_per_transition() < 7_500
+    assert 7_400 < ReplayBuffer.bytes_per_transition() < 7_700  # observation v2: 7,541 B
 
 
 def _drive(limiter: RateLimiter, chunk: int, batch: int, rounds: int) -> list[float]:

@@ -11,13 +11,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bcsac.sim.metrics import wilson_interval
 from bcsac.sim.pipeline import cpu_threads
 from bcsac.training.evaluate import SLICES, evaluate, read_eval
-from bcsac.training.report import REPORT_FILES, cell, report, stat
+from bcsac.training.report import EVENTS, REPORT_FILES, cell, pooled, rate_cell, report, stat
 from tests.training.test_evaluate import add_buckets, make_run
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 HEADER = "| method | train | Top1 | Top10 | Top50 | All | progress All |"
+OUTCOMES = (
+    "| method | train | failure | at-fault collision | rear-ended | off-road | red light | "
+    "near miss | progress total |"
+)
 
 
 @pytest.fixture(autouse=True)
@@ -32,9 +37,14 @@ def runs(sim_ds: Path, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     root = tmp_path_factory.mktemp("report")
     shutil.copytree(sim_ds, root / "DS")
     ds = add_buckets(root / "DS")
-    made = [make_run(root / name, ds, algo, seed)
-            for name, algo, seed in (("bcsac-0", "bc-sac", 0), ("bcsac-1", "bc-sac", 1),
-                                     ("sac-0", "sac", 0))]
+    made = [
+        make_run(root / name, ds, algo, seed)
+        for name, algo, seed in (
+            ("bcsac-0", "bc-sac", 0),
+            ("bcsac-1", "bc-sac", 1),
+            ("sac-0", "sac", 0),
+        )
+    ]
     with cpu_threads("cpu", 1):
         for run in made:
             evaluate(run, batch_size=2)
@@ -58,13 +68,18 @@ def test_mean_and_std_over_seeds_are_numpys(runs: list[Path], reported: tuple[Pa
         values = np.array([e["slices"][name]["policy"]["failure_pct"] for e in evals])
         assert bcsac["failure_pct"][name]["mean"] == pytest.approx(values.mean())
         assert bcsac["failure_pct"][name]["std"] == pytest.approx(values.std(ddof=1))
-    progress = 100.0 * np.array([e["slices"]["all"]["policy"]["progress_ratio_mean"]
-                                 for e in evals])
+    progress = 100.0 * np.array(
+        [e["slices"]["all"]["policy"]["progress_ratio_mean"] for e in evals]
+    )
     assert progress[0] != progress[1]  # different seeds, different policies
     assert bcsac["progress_pct_all"]["mean"] == pytest.approx(progress.mean())
     assert bcsac["progress_pct_all"]["std"] == pytest.approx(progress.std(ddof=1))
-    assert bcsac["failure_pct"]["top1"] == {"mean": None, "std": None, "n": 0,
-                                            "values": [None, None]}  # no test segment in top1
+    assert bcsac["failure_pct"]["top1"] == {
+        "mean": None,
+        "std": None,
+        "n": 0,
+        "values": [None, None],
+    }  # no test segment in top1
     sac = rows[("sac", "all")]
     assert sac["seeds"] == [0] and sac["progress_pct_all"]["std"] == 0.0
     steps = sum(e["actions"]["policy"]["steps"] for e in evals)
@@ -81,10 +96,53 @@ def test_files(reported: tuple[Path, dict]) -> None:
     md = (out / "results.md").read_text()
     assert HEADER in md
     sac, bcsac = result["rows"]
-    all_cell = cell(bcsac["failure_pct"]["all"])
-    assert f"| BC-SAC | All | – | – | {cell(bcsac['failure_pct']['top50'])} | {all_cell} |" in md
+    all_cell = rate_cell(bcsac["failure_pct"]["all"], bcsac["pooled"]["all"]["failure"])
+    top50 = rate_cell(bcsac["failure_pct"]["top50"], bcsac["pooled"]["top50"]["failure"])
+    assert f"| BC-SAC | All | – | – | {top50} | {all_cell} |" in md
+    assert OUTCOMES in md and md.index(HEADER) < md.index(OUTCOMES)
     assert f"| {sac['progress_pct_all']['mean']:.2f} ± – |" in md  # one seed
     assert "- BC-SAC / All: 2 seed(s) (0, 1):" in md
+
+
+def test_pooled_counts_over_seeds(runs: list[Path], reported: tuple[Path, dict]) -> None:
+    """The Wilson interval of the counts summed over seeds, next to the mean ± std."""
+    _, result = reported
+    bcsac = result["rows"][1]
+    evals = [read_eval(r) for r in runs[:2]]
+    for name in ("top50", "all"):
+        for event in EVENTS:
+            count = sum(e["slices"][name]["policy"][f"{event}_count"] for e in evals)
+            n = sum(e["slices"][name]["segments"] for e in evals)
+            lo, hi = wilson_interval(count, n)
+            got = bcsac["pooled"][name][event]
+            assert got == pytest.approx(
+                {"count": count, "n": n, "pct": 100.0 * count / n, "lo": 100 * lo, "hi": 100 * hi}
+            )
+    assert bcsac["pooled"]["top1"]["failure"] is None  # no test segment in top1
+    progress = [e["slices"]["all"]["policy"] for e in evals]
+    assert bcsac["progress_total_pooled_pct_all"] == pytest.approx(
+        100.0
+        * sum(p["progress_m_sum"] for p in progress)
+        / sum(p["expert_progress_m_sum"] for p in progress)
+    )
+    totals = [100.0 * p["progress_total_ratio"] for p in progress]
+    assert bcsac["progress_total_pct_all"]["values"] == pytest.approx(totals)
+    assert bcsac["rates_all"]["at_fault"]["n"] == 2
+
+
+def test_pooled_and_rate_cells() -> None:
+    evals = [
+        {"slices": {"all": {"segments": 4, "policy": {"failure_count": 1.0}}}},
+        {"slices": {"all": {"segments": 6, "policy": {"failure_count": 4.0}}}},
+    ]
+    got = pooled(evals, "all", "failure")
+    assert got is not None and (got["count"], got["n"], got["pct"]) == (5.0, 10, 50.0)
+    assert (got["lo"], got["hi"]) == pytest.approx((23.659, 76.341), abs=1e-3)
+    assert rate_cell(stat([25.0, 66.6]), got) == "45.80 ± 29.42 [23.66, 76.34]"
+    assert rate_cell(stat([]), got) == "–" and rate_cell(stat([3.0]), None) == "3.00 ± –"
+    old = [{"slices": {"all": {"segments": 4, "policy": {"failure_pct": 25.0}}}}]
+    assert pooled(old, "all", "failure") is None  # evaluated before counts were written
+    assert pooled(evals, "top1", "failure") is None
 
 
 def test_stat_and_cells() -> None:

@@ -13,13 +13,16 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from bcsac.cli import app
+from bcsac.sim.build import load_scenes
 from bcsac.training.checkpoint import latest_checkpoint, load_checkpoint, load_policy, read_run
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
+from bcsac.training.demos import DemoWorker, demo_transitions
 from bcsac.training.metrics import read_metrics
-from bcsac.training.trainer import train
+from bcsac.training.trainer import _fill_demos, train, training_segments
 
 TINY_NET = NetworkConfig(hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2,
                                                                     num_heads=1))
@@ -63,6 +66,28 @@ def test_schedule_and_sample_to_insert_ratio_are_counted(sim_ds: Path, tmp_path:
     ratio = final["samples"] / (final["inserts"] - cfg.min_replay)
     assert ratio == pytest.approx(8.0, rel=0.05)
     assert final["samples"] == 240 * cfg.batch_size
+
+
+def test_demo_replay_passes_and_perturbation(sim_ds: Path) -> None:
+    """demo_passes fill the demo replay; perturb fraction 0 and one pass give the expert replay of
+    every segment (in the worker's order); the config checks its demo fields."""
+    ids = training_segments(sim_ds, "all")
+    obs_cfg = SMOKE.observation
+    two = _fill_demos(sim_ds, ids, SMOKE, obs_cfg)
+    assert SMOKE.demo_passes == 2 and len(two) == 2 * len(ids) * 150
+    plain = replace(SMOKE, demo_passes=1, demo_perturb_fraction=0.0)
+    one = _fill_demos(sim_ds, ids, plain, obs_cfg)
+    assert len(one) == len(ids) * 150
+    order = DemoWorker(sim_ds, "train", ids, seed=plain.seed).next_batch_ids()
+    scene = load_scenes(sim_ds, "train", segment_ids=order, obs_cfg=obs_cfg)
+    expert = demo_transitions(scene, obs_cfg=obs_cfg)
+    data = one.state_dict()["data"]  # the rows in insertion order: one chunk of all segments
+    assert torch.equal(data["action"], expert.action)
+    assert torch.equal(data["reward"], expert.reward)
+    with pytest.raises(ValueError, match="demo_perturb_fraction"):
+        replace(SMOKE, demo_perturb_fraction=1.5)
+    with pytest.raises(ValueError, match="demo noise"):
+        replace(SMOKE, demo_noise_accel_mps2=-1.0)
 
 
 def test_a_run_folder_is_not_overwritten(sim_ds: Path, tmp_path: Path) -> None:

@@ -65,6 +65,12 @@ class RewardConfig:
     """Weight of an optional progress term: metres advanced along the route this step."""
 
 
+OBSERVATION_VERSION = 2
+"""The layout of :class:`~bcsac.sim.observations.Observation` this bcsac computes: 1 had the ego
+token (speed, size) only; 2 adds the ego's recent motion, the route, the lead agent and the
+traffic light on the route to it, and picks road points ahead of the ego."""
+
+
 @dataclass(frozen=True)
 class ObservationConfig:
     """Sizes of the ego-centric observation. Loadable from the ``[observation]`` table."""
@@ -72,14 +78,53 @@ class ObservationConfig:
     num_agents: int = 16
     """K nearest other agents."""
     num_road_points: int = 64
-    """P road-graph points (nearest to the ego's grid cell, from the spatial index)."""
+    """P road-graph points: P - P // 2 of them the nearest to the centre of the ego's grid cell,
+    P // 2 the nearest to the centre of the cell ``road_lookahead_m`` ahead (the spatial index
+    lists them per cell)."""
     num_lights: int = 8
     """L nearest traffic lights."""
-    num_route_points: int = 16
-    """R route points ahead of the ego, ``route_spacing_m`` apart."""
+    num_route_points: int = 32
+    """R route points ahead of the ego, ``route_spacing_m`` apart (64 m at the default 2 m)."""
     position_scale_m: float = 50.0
     """Positions are divided by this."""
     speed_scale_mps: float = 20.0
     """Velocities are divided by this."""
     size_scale_m: float = 5.0
     """Box sizes are divided by this."""
+    version: int = OBSERVATION_VERSION
+    """Observation layout (see :data:`OBSERVATION_VERSION`); a run records it and a policy is
+    only driven with the layout it was trained on."""
+    history_steps: int = 3
+    """Past ego states in the ego token: their position in the current ego frame and speed."""
+    history_stride: int = 5
+    """Simulator steps between two past states (3 x 5 steps = the last second at 15 Hz)."""
+    history_scale_m: float = 10.0
+    """Past positions are divided by this (the ego moves a few metres a second)."""
+    road_lookahead_m: float = 25.0
+    """Distance ahead of the ego, along its heading, of the second cell road points come from."""
+    horizon_m: float = 60.0
+    """The lead agent and the traffic light on the route are looked for within this distance; a
+    missing one reads as this far away."""
+    route_probe_m: tuple[float, ...] = (10.0, 25.0, 50.0)
+    """Arc lengths ahead at which the ego token holds the route's position (its curvature)."""
+    corridor_half_width_m: float = 1.5
+    """An agent is the lead when its centre is ahead within this, plus half its width, of the
+    ego's heading line (as the IDM policy's)."""
+    light_route_m: float = 2.5
+    """A traffic light (its stop point) is on the route when it lies ahead of the ego and within
+    this of a route point ahead (route points are 2 m apart; lanes about 3.5 m)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.route_probe_m, list):
+            object.__setattr__(self, "route_probe_m", tuple(self.route_probe_m))
+        if self.version != OBSERVATION_VERSION:
+            raise ValueError(
+                f"observation version {self.version} is not the one this bcsac computes "
+                f"({OBSERVATION_VERSION}); retrain the policy"
+            )
+        if min(self.num_agents, self.num_lights, self.num_road_points) < 0:
+            raise ValueError("num_agents, num_road_points and num_lights must be >= 0")
+        if self.num_route_points < 1:
+            raise ValueError("num_route_points must be at least 1")
+        if self.history_steps < 0 or self.history_stride < 1:
+            raise ValueError("history_steps must be >= 0 and history_stride >= 1")

@@ -20,7 +20,7 @@ from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.geometry import RouteTable
 from bcsac.sim.kernel import StepKernel
 from bcsac.sim.metrics import StepMetrics, step_metrics
-from bcsac.sim.observations import Observation, observe
+from bcsac.sim.observations import Observation, backfill_trail, observe, past_states
 from bcsac.sim.rewards import reward
 from bcsac.sim.scene import Scene
 
@@ -120,6 +120,9 @@ class Simulator:
         self.lower, self.upper = action_bounds(self.sim_cfg, scene.ego_start)
         self.t = 0
         self.ego = scene.ego_start.clone()
+        self.trail = backfill_trail(self.ego, scene.dt_s, self.obs_cfg)
+        """(B, history_steps * history_stride, 4) the ego's previous states, oldest first (before
+        step 0: the constant-speed backfill)."""
         self.start_s = route_position(scene, self.ego)
         self.last_s = self.start_s
 
@@ -131,18 +134,22 @@ class Simulator:
         """Back to step 0 at ``scene.ego_start``; returns the first observation if asked."""
         self.t = 0
         self.ego = self.scene.ego_start.clone()
+        self.trail = backfill_trail(self.ego, self.scene.dt_s, self.obs_cfg)
         self.start_s = route_position(self.scene, self.ego)
         self.last_s = self.start_s
         return self.observe() if with_obs else None
 
     def observe(self) -> Observation:
-        return observe(self.scene, self.t, self.ego, self.obs_cfg)
+        past = past_states(self.trail, self.obs_cfg)
+        return observe(self.scene, self.t, self.ego, self.obs_cfg, past)
 
     def step(self, action: torch.Tensor, with_obs: bool = True) -> StepResult:
         """Apply (B, 2) actions (clipped to the bounds) for one step."""
         if self.done:
             raise RuntimeError("the episode is over; call reset()")
         action = torch.maximum(torch.minimum(action.to(self.ego.dtype), self.upper), self.lower)
+        if self.trail.shape[1]:
+            self.trail = torch.cat([self.trail[:, 1:], self.ego[:, None]], dim=1)
         self.ego = step_torch(
             self.ego, action, self.wheelbase_m, self.scene.dt_s, self.sim_cfg.rear_fraction
         )

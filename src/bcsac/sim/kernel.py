@@ -10,7 +10,8 @@ and by the slow paths of small-last-axis reductions, ``stack`` and ``where`` in 
   nearer than ``exact_within_m``; only those are compared exactly, in closed form: in the ego's
   frame an agent's corners span ``u +- (|l cos| + |w sin|)`` along x (and likewise along y), which
   gives the four separating-axis depths directly, and the nearest corner of either box to the
-  other box (as a rectangle) gives the exact distance of disjoint boxes;
+  other box (as a rectangle) gives the exact distance of disjoint boxes; the agent centre's
+  (u, v) there also gives the rear sector (``u < -|v|``) of ``rear_collision``;
 - the road edges near the ego come from the grid cell of the ego's centre (the cell lists every
   edge within ``edge_margin_m``, far more than the ego's half diagonal).
 
@@ -152,7 +153,7 @@ class StepKernel:
         x, y, h = pose[:, 0], pose[:, 1], pose[:, 2]
         cos_h, sin_h = h.cos(), h.sin()
         near_miss_m = cfg.near_miss_m
-        collision, distance = self._agents(t, x, y, cos_h, sin_h, cfg.exact_within_m)
+        collision, rear, distance = self._agents(t, x, y, cos_h, sin_h, cfg.exact_within_m)
         edge = self._edge_distance(x, y, cos_h, sin_h)
         return StepMetrics(
             collision=collision,
@@ -160,6 +161,7 @@ class StepKernel:
             near_miss=distance < near_miss_m,
             offroad=edge > OFFROAD_TOL_M,
             edge_distance_m=edge,
+            rear_collision=rear,
         )
 
     def _agents(
@@ -170,9 +172,10 @@ class StepKernel:
         cos_h: torch.Tensor,
         sin_h: torch.Tensor,
         exact_within_m: float,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B,) collision and ego-to-nearest-box distance at step t: exact where the cheap lower
-        bound (centre distance minus both half diagonals) is below ``exact_within_m``, that bound
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B,) collision, rear collision (every overlapping agent's centre in the ego's rear
+        sector) and ego-to-nearest-box distance at step t: exact where the cheap lower bound
+        (centre distance minus both half diagonals) is below ``exact_within_m``, that bound
         elsewhere, inf without agents. Only the near pairs get the exact box test."""
         ag = self.agents
         dx, dy = ag.x[t] - x[:, None], ag.y[t] - y[:, None]
@@ -180,7 +183,7 @@ class StepKernel:
             (dx * dx + dy * dy).sqrt() - (self.half_diag[:, None] + ag.half_diag) + ag.penalty[t]
         )
         b, a = (bound < exact_within_m).nonzero(as_tuple=True)
-        overlap, gap = _box_pairs(
+        overlap, gap, rear = _box_pairs(
             dx[b, a],
             dy[b, a],
             cos_h[b],
@@ -195,7 +198,9 @@ class StepKernel:
         distance = bound.index_put((b, a), gap * ~overlap)
         distance = distance.amin(-1) if distance.shape[-1] else x.new_full(x.shape, FAR_M)
         collision = torch.zeros_like(x).index_add_(0, b, overlap.to(x.dtype)) > 0
-        return collision, torch.where(distance >= 0.5 * FAR_M, torch.inf, distance)
+        not_rear = torch.zeros_like(x).index_add_(0, b, (overlap & ~rear).to(x.dtype)) > 0
+        distance = torch.where(distance >= 0.5 * FAR_M, torch.inf, distance)
+        return collision, collision & ~not_rear, distance
 
     def _edge_distance(
         self, x: torch.Tensor, y: torch.Tensor, cos_h: torch.Tensor, sin_h: torch.Tensor
@@ -227,9 +232,11 @@ def _box_pairs(
     agent_sin: torch.Tensor,
     al: torch.Tensor,
     aw: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Overlap and exact distance of N box pairs (all (N,)): the agent centre offset (dx, dy) from
-    the ego, ego heading (cos, sin) and half sizes (el, ew), agent heading and half sizes.
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Overlap, exact distance and rear sector of N box pairs (all (N,)): the agent centre offset
+    (dx, dy) from the ego, ego heading (cos, sin) and half sizes (el, ew), agent heading and half
+    sizes. The rear sector is :func:`bcsac.sim.metrics.in_rear_sector`: the agent centre at
+    ``u < -|v|`` in the ego frame.
 
     In the ego frame the agent's corners span u +- (al |cos r| + aw |sin r|) along x (r = the
     relative heading), so the separating-axis depths are closed-form; for disjoint boxes the
@@ -249,7 +256,7 @@ def _box_pairs(
         _corners_to_rect(u, v, al * rel_c, aw * rel_s, al * rel_s, aw * rel_c, el, ew),
         _corners_to_rect(u2, v2, el * rel_c, -ew * rel_s, -el * rel_s, ew * rel_c, al, aw),
     )
-    return overlap, gap
+    return overlap, gap, u < -v.abs()
 
 
 def _corners_to_rect(

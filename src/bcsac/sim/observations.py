@@ -2,6 +2,9 @@
 
 Everything is expressed in the ego frame (centred on the ego box, x forward along its heading,
 y to its left) and divided by the scales of :class:`~bcsac.sim.config.ObservationConfig`.
+This is layout 2 (:data:`~bcsac.sim.config.OBSERVATION_VERSION`): the ego token also holds the
+ego's last second of motion, its pose relative to the route and the route's bend ahead, the lead
+agent in its corridor and the traffic light on its route (see :func:`ego_layout`).
 Shapes: ``B`` scenes; ``K``, ``P``, ``L``, ``R`` the configured numbers of agents, road points,
 lights and route points. Padded rows are zero and False in their mask. The features of each
 group are listed in ``docs/simulator.md`` (## Observations) and in the constants below.
@@ -25,6 +28,10 @@ from bcsac.sim.scene import Scene
 
 __all__ = [
     "EGO_FEATURES",
+    "ego_features",
+    "ego_layout",
+    "backfill_trail",
+    "past_states",
     "AGENT_FEATURES",
     "ROAD_FEATURES",
     "LIGHT_FEATURES",
@@ -40,8 +47,43 @@ __all__ = [
 NUM_AGENT_TYPES = len(AgentType)
 NUM_MAP_TYPES = len(MapFeatureType)
 NUM_LIGHT_STATES = len(LightState)
-EGO_FEATURES = 3
+EGO_BASE = 3
 """speed / speed_scale, length / size_scale, width / size_scale."""
+LEAD_FEATURES = 4
+"""present, gap_m / position_scale (the horizon when absent), lead speed along the ego heading /
+speed_scale, closing speed / speed_scale."""
+ROUTE_POSE = 3
+"""lateral offset of the ego from the route / size_scale (positive: the ego is left of it), cos,
+sin of the route direction in the ego frame."""
+
+
+def ego_layout(cfg: ObservationConfig) -> dict[str, slice]:
+    """Where each group of the ego token lies: base, history (x, y / history_scale, speed /
+    speed_scale per past state, nearest first), route (:data:`ROUTE_POSE`, then x, y /
+    position_scale of the route at each ``route_probe_m``), lead (:data:`LEAD_FEATURES`), light
+    (present, distance along the route / position_scale (the horizon when absent), one-hot
+    LightState of the nearest light on the route ahead)."""
+    sizes = {
+        "base": EGO_BASE,
+        "history": 3 * cfg.history_steps,
+        "route": ROUTE_POSE + 2 * len(cfg.route_probe_m),
+        "lead": LEAD_FEATURES,
+        "light": 2 + NUM_LIGHT_STATES,
+    }
+    out, start = {}, 0
+    for name, n in sizes.items():
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
+def ego_features(cfg: ObservationConfig) -> int:
+    """Width of the ego token for ``cfg``."""
+    return ego_layout(cfg)["light"].stop
+
+
+EGO_FEATURES = ego_features(ObservationConfig())
+"""Width of the ego token with the default :class:`ObservationConfig` (31)."""
 AGENT_FEATURES = 8 + NUM_AGENT_TYPES
 """x, y (/ position_scale), cos, sin of the relative heading, relative vx, vy (/ speed_scale),
 length, width (/ size_scale), one-hot AgentType (4): 12."""
@@ -58,13 +100,14 @@ class Observation:
     """What the policy sees at one step, for B scenes."""
 
     ego: torch.Tensor
-    """(B, EGO_FEATURES) float."""
+    """(B, ego_features(cfg)) float: see :func:`ego_layout`."""
     agents: torch.Tensor
     """(B, K, AGENT_FEATURES) float: the K nearest valid agents, nearest first."""
     agents_mask: torch.Tensor
     """(B, K) bool."""
     road: torch.Tensor
-    """(B, P, ROAD_FEATURES) float: the road points of the ego's index cell, nearest first."""
+    """(B, P, ROAD_FEATURES) float: the road points listed for the ego's index cell, then those
+    of the cell ``road_lookahead_m`` ahead, each nearest to its cell's centre first."""
     road_mask: torch.Tensor
     """(B, P) bool."""
     lights: torch.Tensor
@@ -84,7 +127,7 @@ class Observation:
 def observation_shapes(cfg: ObservationConfig) -> dict[str, tuple[int, ...]]:
     """Per-scene shape of each :class:`Observation` field (without the batch axis)."""
     return {
-        "ego": (EGO_FEATURES,),
+        "ego": (ego_features(cfg),),
         "agents": (cfg.num_agents, AGENT_FEATURES),
         "agents_mask": (cfg.num_agents,),
         "road": (cfg.num_road_points, ROAD_FEATURES),
@@ -176,6 +219,8 @@ class Observer:
                 f"num_road_points={cfg.num_road_points}; build it with this ObservationConfig"
             )
         self.num_steps = scene.num_steps
+        self.dt_s = scene.dt_s
+        self._ego_length = scene.ego_size[:, 0]
         dev, dtype = scene.ego_log.device, scene.ego_log.dtype
         n_b = scene.batch_size
         self._batch = torch.arange(n_b, device=dev)[:, None]
@@ -234,17 +279,37 @@ class Observer:
         self._route_xy = _rows(xy)
         self._route_off = self._batch * xy.shape[1]
         self._route_steps = torch.arange(self.cfg.num_route_points, device=xy.device)
+        self._route_s = scene.route_s.contiguous()
+        self._route_last = valid.sum(dim=1).clamp(min=1) - 1
+        self._probe_m = torch.tensor(self.cfg.route_probe_m, dtype=xy.dtype, device=xy.device)
 
-    def __call__(self, t: int, ego_state: torch.Tensor) -> Observation:
-        """The observation at step ``t`` (0 .. num_steps) of ego states (B, 4)."""
+    def __call__(
+        self, t: int, ego_state: torch.Tensor, past: torch.Tensor | None = None
+    ) -> Observation:
+        """The observation at step ``t`` (0 .. num_steps) of ego states (B, 4); ``past`` (B, H, 4)
+        are the ego's states ``history_stride``, 2 x, ... steps earlier (:func:`past_states`;
+        None: as if it had driven at constant speed and heading, :func:`backfill_trail`)."""
         if not 0 <= t <= self.num_steps:
             raise IndexError(f"step {t} is outside 0..{self.num_steps}")
         frame = _Frame.of(ego_state)
-        ego = torch.cat([ego_state[:, 3:4] / self.cfg.speed_scale_mps, self._ego_size], dim=-1)
         agents, agents_mask = self._agents(t, frame)
         road, road_mask = self._road_points(frame)
         lights, lights_mask = self._lights(t, frame)
-        route, route_mask = self._route_points(frame)
+        route, route_mask, route_idx = self._route_points(frame)
+        a_idx, direction, s_ego = self._route_pose(frame)
+        if past is None:
+            past = past_states(backfill_trail(ego_state, self.dt_s, self.cfg), self.cfg)
+        ego = torch.cat(
+            [
+                ego_state[:, 3:4] / self.cfg.speed_scale_mps,
+                self._ego_size,
+                self._history(past, frame),
+                self._route_features(frame, a_idx, direction, s_ego),
+                self._lead(agents, agents_mask, ego_state),
+                self._light_on_route(lights, lights_mask, route, route_mask, route_idx, s_ego),
+            ],
+            dim=-1,
+        )
         return Observation(
             ego=ego,
             agents=agents,
@@ -272,12 +337,20 @@ class Observer:
         feats = torch.cat([rel, static], dim=-1) * mask[..., None]
         return _pad(feats, self.cfg.num_agents), _pad(mask, self.cfg.num_agents)
 
-    def _road_points(self, frame: _Frame) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, P, ROAD_FEATURES) features of the road points listed for the ego's cell, (B, P)."""
+    def _cell(self, xy: torch.Tensor) -> torch.Tensor:
+        """(B, 2) positions -> (B,) flat row of their cell in the packed cell lists."""
         nx, ny = self._grid_shape
-        ij = torch.floor((frame.xy[:, 0] - self._grid_origin) / self._cell_m).long()
-        cell = ij[:, 0].clamp(0, nx - 1) * ny + ij[:, 1].clamp(0, ny - 1)
-        idx = self._road_cells.index_select(0, cell + self._cell_off)  # (B, P)
+        ij = torch.floor((xy - self._grid_origin) / self._cell_m).long()
+        return ij[:, 0].clamp(0, nx - 1) * ny + ij[:, 1].clamp(0, ny - 1) + self._cell_off
+
+    def _road_points(self, frame: _Frame) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, P, ROAD_FEATURES) features of the road points listed for the ego's cell and for the
+        cell ``road_lookahead_m`` ahead, (B, P) mask."""
+        n_p = self.cfg.num_road_points
+        ahead = frame.xy[:, 0] + self.cfg.road_lookahead_m * frame.rot[:, :, 0]
+        near = self._road_cells.index_select(0, self._cell(frame.xy[:, 0]))[:, : n_p - n_p // 2]
+        far = self._road_cells.index_select(0, self._cell(ahead))[:, : n_p // 2]
+        idx = torch.cat([near, far], dim=1)  # (B, P)
         mask = idx >= 0  # road_cells lists valid road points only
         flat = (idx.clamp(min=0) + self._road_off).view(-1)
         rows = self._road.index_select(0, flat).view(idx.shape[0], -1, ROAD_FEATURES)
@@ -305,8 +378,9 @@ class Observer:
         along = ((xy[:, 0] - row[:, :2]) * row[:, 2:]).sum(-1, keepdim=True)
         return near + (along > 0).long()  # step is 0 at the end: never past the last point
 
-    def _route_points(self, frame: _Frame) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, R, 2) the next R route points in the ego frame, (B, R) mask (False past the end)."""
+    def _route_points(self, frame: _Frame) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, R, 2) the next R route points in the ego frame, (B, R) mask (False past the end),
+        (B, R) their route indices."""
         n_route = self._route_valid.shape[1]
         idx = self.route_start(frame.xy) + self._route_steps  # (B, R)
         mask = idx < n_route
@@ -314,7 +388,111 @@ class Observer:
         mask &= self._route_valid.gather(1, idx)
         rows = self._route_xy.index_select(0, (idx + self._route_off).view(-1))
         xy = _rotate(rows.view(idx.shape[0], -1, 2) - frame.xy, frame.rot)
-        return xy * (mask[..., None] / self.cfg.position_scale_m), mask
+        return xy * (mask[..., None] / self.cfg.position_scale_m), mask, idx
+
+    def _route_pose(self, frame: _Frame) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The route segment the ego projects onto: (B,) index of its start point, (B, 2) unit
+        direction (scene axes; 0 on a route of one point), (B,) arc length of the projection."""
+        a_idx = (self.route_start(frame.xy)[:, 0] - 1).clamp(min=0)
+        row = self._route.index_select(0, a_idx + self._route_off[:, 0])  # x y step_x step_y
+        length = row[:, 2:].norm(dim=-1, keepdim=True)
+        direction = row[:, 2:] / length.clamp_min(1e-6)
+        along = ((frame.xy[:, 0] - row[:, :2]) * direction).sum(-1)
+        s_ego = self._route_s.gather(1, a_idx[:, None])[:, 0] + along
+        return a_idx, direction, s_ego
+
+    def _route_features(
+        self, frame: _Frame, a_idx: torch.Tensor, direction: torch.Tensor, s_ego: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, ROUTE_POSE + 2 * probes): lateral offset, route direction in the ego frame, and
+        the route's position ``route_probe_m`` ahead of the projection (ego frame)."""
+        start = self._route_xy.index_select(0, a_idx + self._route_off[:, 0])
+        rel = frame.xy[:, 0] - start
+        lateral = direction[:, 0] * rel[:, 1] - direction[:, 1] * rel[:, 0]
+        local_dir = torch.bmm(direction[:, None], frame.rot)[:, 0]
+        probe = s_ego[:, None] + self._probe_m  # (B, n)
+        idx = torch.searchsorted(self._route_s, probe.contiguous())
+        idx = torch.minimum(idx, self._route_last[:, None])
+        pts = self._route_xy.index_select(0, (idx + self._route_off).view(-1))
+        pts = _rotate(pts.view(idx.shape[0], -1, 2) - frame.xy, frame.rot)
+        pts = pts.reshape(idx.shape[0], -1) / self.cfg.position_scale_m
+        pose = torch.cat([lateral[:, None] / self.cfg.size_scale_m, local_dir], dim=-1)
+        return torch.cat([pose, pts], dim=-1)
+
+    def _history(self, past: torch.Tensor, frame: _Frame) -> torch.Tensor:
+        """(B, H, 4) past ego states -> (B, 3H): x, y in the current ego frame / history_scale,
+        speed / speed_scale, nearest first."""
+        if past.shape[1] == 0:
+            return past.new_zeros(past.shape[0], 0)
+        xy = _rotate(past[..., :2] - frame.xy, frame.rot) / self.cfg.history_scale_m
+        speed = past[..., 3:4] / self.cfg.speed_scale_mps
+        return torch.cat([xy, speed], dim=-1).reshape(past.shape[0], -1)
+
+    def _lead(
+        self, agents: torch.Tensor, mask: torch.Tensor, ego_state: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, LEAD_FEATURES) of the nearest of the K observed agents in the ego's corridor."""
+        cfg = self.cfg
+        x, y = agents[..., 0] * cfg.position_scale_m, agents[..., 1] * cfg.position_scale_m
+        length, width = agents[..., 6] * cfg.size_scale_m, agents[..., 7] * cfg.size_scale_m
+        in_lane = mask & (x > 0) & (y.abs() < cfg.corridor_half_width_m + 0.5 * width)
+        gap = (x - 0.5 * (self._ego_length[:, None] + length)).clamp(min=0.0)
+        gap = gap + (~in_lane) * _FAR2
+        gap_m, lead = gap.min(dim=1)
+        present = gap_m < cfg.horizon_m
+        rel_vx = agents[..., 4].gather(1, lead[:, None])[:, 0] * cfg.speed_scale_mps * present
+        speed = (ego_state[:, 3] + rel_vx) * present
+        gap_m = torch.where(present, gap_m, torch.full_like(gap_m, cfg.horizon_m))
+        feats = [present.to(agents.dtype), gap_m / cfg.position_scale_m, speed, -rel_vx]
+        feats[2:] = [f / cfg.speed_scale_mps for f in feats[2:]]
+        return torch.stack(feats, dim=-1)
+
+    def _light_on_route(
+        self,
+        lights: torch.Tensor,
+        lights_mask: torch.Tensor,
+        route: torch.Tensor,
+        route_mask: torch.Tensor,
+        route_idx: torch.Tensor,
+        s_ego: torch.Tensor,
+    ) -> torch.Tensor:
+        """(B, 2 + NUM_LIGHT_STATES) of the nearest observed light ahead of the ego within
+        ``light_route_m`` of a route point ahead (distance along the route from the ego's
+        projection)."""
+        cfg = self.cfg
+        d = (lights[:, :, None, :2] - route[:, None]) * cfg.position_scale_m  # (B, L, R, 2)
+        d2 = (d * d).sum(-1) + (~route_mask[:, None]) * _FAR2
+        d2_min, j = d2.min(dim=2)  # (B, L)
+        along = self._route_s.gather(1, route_idx).gather(1, j) - s_ego[:, None]
+        ahead = lights[..., 0] > 0
+        on = lights_mask & ahead & (d2_min < cfg.light_route_m**2) & (along < cfg.horizon_m)
+        dist, k = (along.clamp(min=0.0) + (~on) * _FAR2).min(dim=1)
+        present = dist < cfg.horizon_m
+        state = lights[..., 2:].gather(1, k[:, None, None].expand(-1, 1, NUM_LIGHT_STATES))[:, 0]
+        dist = torch.where(present, dist, torch.full_like(dist, cfg.horizon_m))
+        head = torch.stack([present.to(lights.dtype), dist / cfg.position_scale_m], dim=-1)
+        return torch.cat([head, state * present[:, None]], dim=-1)
+
+
+def backfill_trail(ego_state: torch.Tensor, dt_s: float, cfg: ObservationConfig) -> torch.Tensor:
+    """(B, 4) start states -> (B, history_steps * history_stride, 4) the states before them,
+    oldest first, as if the ego had driven at its speed and heading (the trail a simulator starts
+    an episode with)."""
+    n = cfg.history_steps * cfg.history_stride
+    back = torch.arange(n, 0, -1, device=ego_state.device, dtype=ego_state.dtype) * dt_s
+    heading = ego_state[:, 2:3]
+    dist = ego_state[:, 3:4] * back  # (B, n)
+    x = ego_state[:, 0:1] - dist * torch.cos(heading)
+    y = ego_state[:, 1:2] - dist * torch.sin(heading)
+    rest = ego_state[:, None, 2:].expand(-1, n, 2)
+    return torch.cat([torch.stack([x, y], dim=-1), rest], dim=-1)
+
+
+def past_states(trail: torch.Tensor, cfg: ObservationConfig) -> torch.Tensor:
+    """(B, N >= history_steps * history_stride, 4) previous states, oldest first -> (B, H, 4)
+    the states ``history_stride``, 2 x, ... steps before the current one, nearest first."""
+    idx = [trail.shape[1] - k * cfg.history_stride for k in range(1, cfg.history_steps + 1)]
+    return trail[:, idx]
 
 
 _OBSERVERS: dict[tuple[int, ObservationConfig], Observer] = {}
@@ -333,11 +511,16 @@ def observer_for(scene: Scene, cfg: ObservationConfig | None = None) -> Observer
 
 
 def observe(
-    scene: Scene, t: int, ego_state: torch.Tensor, cfg: ObservationConfig | None = None
+    scene: Scene,
+    t: int,
+    ego_state: torch.Tensor,
+    cfg: ObservationConfig | None = None,
+    past: torch.Tensor | None = None,
 ) -> Observation:
     """The observation of every scene at step ``t`` (0 .. num_steps) for ego states (B, 4)
-    [x_m, y_m, heading_rad, speed_mps] in the scene's local frame.
+    [x_m, y_m, heading_rad, speed_mps] in the scene's local frame, with the ego's ``past``
+    states (B, H, 4) (:func:`past_states`; None: constant-speed backfill).
 
     The first call for a scene packs it (:class:`Observer`, kept while the scene lives).
     """
-    return observer_for(scene, cfg)(t, ego_state)
+    return observer_for(scene, cfg)(t, ego_state, past)

@@ -13,11 +13,13 @@ import torch
 from bcsac.datasets.io import read_manifest
 from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
-from bcsac.sim.env import Simulator, evaluate_pose, route_position
+from bcsac.sim.env import Simulator, evaluate_pose, route_position, route_table
 from bcsac.sim.metrics import (
     EpisodeMetrics,
     StepMetrics,
     episode_metrics,
+    lights_on_route,
+    red_light_steps,
     stack_steps,
     summarize,
 )
@@ -44,6 +46,15 @@ def expert_progress_m(scene: Scene) -> torch.Tensor:
     return route_position(scene, scene.ego_log[:, -1]) - route_position(scene, scene.ego_log[:, 0])
 
 
+def red_lights_run(scene: Scene, ego: torch.Tensor, ego_s_m: torch.Tensor) -> torch.Tensor:
+    """(B, T) bool red-light running per step (:func:`bcsac.sim.metrics.red_light_steps`) of ego
+    states (B, K, >=2) at route arc lengths (B, K), against the scene's lights on its route."""
+    light_s, on_route = lights_on_route(scene, route_table(scene))
+    return red_light_steps(
+        ego[..., :2], ego_s_m, scene.light_xy, light_s, on_route, scene.light_state
+    )
+
+
 @torch.inference_mode()
 def run_episodes(
     scene: Scene,
@@ -55,7 +66,7 @@ def run_episodes(
     """Run ``policy`` for the T steps of every segment at once (a loop over steps only)."""
     sim = Simulator(scene, sim_cfg, reward_cfg, obs_cfg)
     obs = sim.reset(with_obs=policy.needs_observation)
-    states, rewards, per_step = [sim.ego], [], []
+    states, rewards, per_step, route_s = [sim.ego], [], [], [sim.last_s]
     progress = torch.zeros_like(sim.start_s)
     for t in range(scene.num_steps):
         result = sim.step(policy.act(scene, t, sim.ego, obs), with_obs=policy.needs_observation)
@@ -63,24 +74,29 @@ def run_episodes(
         states.append(result.ego)
         rewards.append(result.reward)
         per_step.append(result.metrics)
+        route_s.append(sim.last_s)
         progress = result.progress_m
     steps = stack_steps(per_step)
-    return Rollout(
-        ego=torch.stack(states, dim=1),
-        reward=torch.stack(rewards, dim=1),
-        steps=steps,
-        episode=episode_metrics(steps, progress, expert_progress_m(scene)),
+    ego = torch.stack(states, dim=1)
+    red = red_lights_run(scene, ego, torch.stack(route_s, dim=1))
+    episode = episode_metrics(
+        steps, progress, expert_progress_m(scene), ego_speed_mps=ego[:, 1:, 3], red_light=red
     )
+    return Rollout(ego=ego, reward=torch.stack(rewards, dim=1), steps=steps, episode=episode)
 
 
 @torch.inference_mode()
 def log_episode(scene: Scene, sim_cfg: SimConfig | None = None) -> EpisodeMetrics:
     """The logged ego judged by the same metrics, at the same steps t = 1 ... T."""
     cfg = sim_cfg or SimConfig()
-    steps = range(1, scene.num_steps + 1)
-    per_step = [evaluate_pose(scene, t, scene.ego_log[:, t], cfg) for t in steps]
-    progress = expert_progress_m(scene)
-    return episode_metrics(stack_steps(per_step), progress, progress)
+    log = scene.ego_log
+    per_step = [evaluate_pose(scene, t, log[:, t], cfg) for t in range(1, scene.num_steps + 1)]
+    route_s = torch.stack([route_position(scene, log[:, t]) for t in range(log.shape[1])], 1)
+    red = red_lights_run(scene, log, route_s)
+    progress = route_s[:, -1] - route_s[:, 0]
+    return episode_metrics(
+        stack_steps(per_step), progress, progress, ego_speed_mps=log[:, 1:, 3], red_light=red
+    )
 
 
 def concat_episodes(parts: list[EpisodeMetrics]) -> EpisodeMetrics:
@@ -125,4 +141,3 @@ def simulate_split(
 def split_size(ds: Path | str, split: str) -> int:
     """Segments in ``split`` of dataset ``ds``, from its manifest."""
     return int(read_manifest(Path(ds))["splits"].get(split, {}).get("segments", 0))
-

@@ -32,7 +32,9 @@ from bcsac.training.networks import Actor, BCNet
 from bcsac.training.policy import NetworkPolicy
 
 RUN_FORMAT = "bcsac-run"
-RUN_VERSION = 1
+RUN_VERSION = 2
+"""2: the observation layout is recorded in the config (``observation``, version 2); runs of
+version 1 were trained on observation layout 1, which this bcsac no longer computes."""
 RUN_FILE = "run.json"
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.json"
@@ -68,7 +70,13 @@ def read_run(run: Path | str) -> dict[str, Any]:
 
 
 def run_config(info: dict[str, Any]) -> TrainConfig:
-    """The :class:`TrainConfig` recorded in a run's ``run.json``."""
+    """The :class:`TrainConfig` recorded in a run's ``run.json`` (ValueError for a run trained
+    on an observation layout this bcsac does not compute)."""
+    if int(info.get("version", 0)) < 2 or "observation" not in info["config"]:
+        raise ValueError(
+            "this run was trained on observation layout 1 (bcsac before observation v2); "
+            "this bcsac cannot drive it: train it again"
+        )
     return from_mapping(TrainConfig, info["config"])
 
 
@@ -107,7 +115,9 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict[str,
 
 
 def policy_network(cfg: TrainConfig, obs_cfg: ObservationConfig | None = None) -> Actor | BCNet:
-    """A fresh (untrained) network of the kind ``cfg.algo`` drives with."""
+    """A fresh (untrained) network of the kind ``cfg.algo`` drives with, for ``obs_cfg``
+    (default: the config's ``observation``)."""
+    obs_cfg = obs_cfg or cfg.observation
     if cfg.algo == "bc":
         return BCNet(obs_cfg, cfg.network)
     return Actor(obs_cfg, cfg.network)
@@ -130,5 +140,6 @@ def load_policy(
     net = policy_network(cfg).to(device)
     net.load_state_dict(state["policy"])
     net.eval()
-    return NetworkPolicy(net, name=cfg.algo, sim_cfg=SimConfig(), deterministic=deterministic,
-                         seed=cfg.seed)
+    return NetworkPolicy(
+        net, name=cfg.algo, sim_cfg=SimConfig(), deterministic=deterministic, seed=cfg.seed
+    )

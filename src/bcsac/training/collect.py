@@ -263,6 +263,7 @@ class RolloutWorker:
             else {
                 "t": sim.t,
                 "ego": sim.ego.clone(),
+                "trail": sim.trail.clone(),
                 "start_s": sim.start_s.clone(),
                 "last_s": sim.last_s.clone(),
             },
@@ -284,7 +285,7 @@ class RolloutWorker:
             assert self._sim is not None
             saved = state["sim"]
             self._sim.t = int(saved["t"])
-            for name in ("ego", "start_s", "last_s"):
+            for name in ("ego", "trail", "start_s", "last_s"):
                 setattr(self._sim, name, saved[name].to(self.device))
             self._episode = {k: v.to(self.device) for k, v in state["episode"].items()}
             self._obs = self._sim.observe()

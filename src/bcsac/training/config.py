@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bcsac.config import from_mapping
+from bcsac.sim.config import ObservationConfig
 
 ALGOS = ("bc-sac", "sac", "bc")
 TRAIN_BUCKETS = ("all", "top1", "top10", "top50")
@@ -128,9 +129,25 @@ class TrainConfig:
     min_replay: int = 512
     """Rollout transitions collected before the first RL update."""
     replay_capacity: int = 50_000
-    """Rollout replay buffer size (transitions; about 7 kB each with the default observation)."""
+    """Rollout replay buffer size (transitions; about 7.5 kB each with the default observation)."""
     demo_capacity: int = 50_000
     """Demo replay buffer size; filled from the training bucket's logged segments."""
+    demo_passes: int = 2
+    """Passes over the training bucket's segments that fill the demo replay (up to
+    ``demo_capacity``), each with fresh seeded noise: every pass perturbs other episodes, in
+    other ways."""
+    demo_perturb_fraction: float = 0.5
+    """Probability that a demo episode is perturbed (DART / ChauffeurNet style): it executes the
+    tracker's action plus noise and stores the tracker's clean action at every visited state, so
+    the imitation learns how to come back to the log. 0: every demo episode is the expert
+    replay, as before perturbed demonstrations (the other episodes always are)."""
+    demo_noise_steer_rad: float = 0.05
+    """Standard deviation of the steering noise of perturbed demo episodes (rad)."""
+    demo_noise_accel_mps2: float = 1.0
+    """Standard deviation of the acceleration noise of perturbed demo episodes (m/s^2)."""
+    demo_noise_correlation_steps: float = 15.0
+    """Correlation time of that noise (an Ornstein-Uhlenbeck process), in simulator steps (15:
+    1 s at the datasets' 15 Hz; 0: white noise)."""
     num_workers: int = 1
     """Rollout workers (processes with engine local, Ray actors with engine ray; 0: in the
     learner's process)."""
@@ -148,26 +165,60 @@ class TrainConfig:
     device: str = "auto"
     """Learner device: auto (CUDA when present), cpu or cuda. Workers run on the CPU."""
     network: NetworkConfig = field(
-        default_factory=lambda: NetworkConfig(encoder=EncoderConfig(d_model=32, num_latents=8,
-                                                                    num_heads=2))
+        default_factory=lambda: NetworkConfig(
+            encoder=EncoderConfig(d_model=32, num_latents=8, num_heads=2)
+        )
     )
     """The networks; the default encoder is small (d_model 32, 8 latents) so a laptop CPU trains
     it."""
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    """What the policy sees (a nested ``[train.observation]`` table); recorded in the run, and
+    ``bcsac evaluate`` drives the policy with the same."""
+    history_dropout: float = 0.5
+    """Share of imitation (BC and bc-sac's IL) samples whose ego-history features are zeroed, so
+    the policy cannot lean on its own past motion alone (the copycat problem of imitation)."""
 
     def __post_init__(self) -> None:
         net: Any = self.network
         if isinstance(net, dict):  # a nested TOML table
             object.__setattr__(self, "network", from_mapping(NetworkConfig, net))
+        obs: Any = self.observation
+        if isinstance(obs, dict):
+            object.__setattr__(self, "observation", from_mapping(ObservationConfig, obs))
+        if not 0.0 <= self.history_dropout <= 1.0:
+            raise ValueError(f"history_dropout must be in [0, 1], not {self.history_dropout}")
+        self._check_demos()
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {', '.join(ALGOS)}, not {self.algo!r}")
         if self.train_on not in TRAIN_BUCKETS:
-            raise ValueError(f"train_on must be one of {', '.join(TRAIN_BUCKETS)}, "
-                             f"not {self.train_on!r}")
+            raise ValueError(
+                f"train_on must be one of {', '.join(TRAIN_BUCKETS)}, not {self.train_on!r}"
+            )
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be local or ray, not {self.engine!r}")
-        if min(self.steps, self.batch_size, self.bc_batch_size, self.il_every, self.envs_per_worker,
-               self.rollout_steps, self.checkpoint_every, self.log_every) < 1:
-            raise ValueError("steps, batch sizes, il_every, envs_per_worker, rollout_steps, "
-                             "checkpoint_every and log_every must be at least 1")
+        if (
+            min(
+                self.steps,
+                self.batch_size,
+                self.bc_batch_size,
+                self.il_every,
+                self.envs_per_worker,
+                self.rollout_steps,
+                self.checkpoint_every,
+                self.log_every,
+            )
+            < 1
+        ):
+            raise ValueError(
+                "steps, batch sizes, il_every, envs_per_worker, rollout_steps, "
+                "checkpoint_every and log_every must be at least 1"
+            )
         if self.num_workers < 0 or self.samples_per_insert <= 0 or not 0 < self.tau <= 1:
             raise ValueError("num_workers >= 0, samples_per_insert > 0 and 0 < tau <= 1")
+
+    def _check_demos(self) -> None:
+        if self.demo_passes < 1 or not 0.0 <= self.demo_perturb_fraction <= 1.0:
+            raise ValueError("demo_passes must be at least 1 and demo_perturb_fraction in [0, 1]")
+        noise = (self.demo_noise_steer_rad, self.demo_noise_accel_mps2)
+        if min(*noise, self.demo_noise_correlation_steps) < 0:
+            raise ValueError("demo noise scales and demo_noise_correlation_steps must be >= 0")

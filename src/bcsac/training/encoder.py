@@ -22,6 +22,7 @@ from bcsac.sim.observations import (
     ROAD_FEATURES,
     ROUTE_FEATURES,
     Observation,
+    ego_features,
 )
 from bcsac.training.config import EncoderConfig
 
@@ -34,7 +35,8 @@ TOKEN_FEATURES = {
     "lights": LIGHT_FEATURES,
     "route": ROUTE_FEATURES,
 }
-"""Input features of each token type, in token order."""
+"""Input features of each token type, in token order (the ego's with the default config; see
+:func:`~bcsac.sim.observations.ego_features`)."""
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int, dropout: float) -> nn.Sequential:
@@ -79,7 +81,8 @@ class ObservationEncoder(nn.Module):
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.cfg = cfg = cfg or EncoderConfig()
         d = cfg.d_model
-        self.embed = nn.ModuleDict({k: _mlp(n, d, d, 0.0) for k, n in TOKEN_FEATURES.items()})
+        widths = {**TOKEN_FEATURES, "ego": ego_features(self.obs_cfg)}
+        self.embed = nn.ModuleDict({k: _mlp(n, d, d, 0.0) for k, n in widths.items()})
         self.type_embedding = nn.Parameter(0.02 * torch.randn(len(TOKEN_FEATURES), d))
         self.latents = nn.Parameter(0.02 * torch.randn(cfg.num_latents, d))
         self.cross = nn.ModuleList([_Block(cfg, True) for _ in range(cfg.num_cross_layers)])

@@ -18,9 +18,18 @@ the log's inferred expert actions are counted in fixed bins over the simulator's
                             "at_bound": {"steer_rad", "accel_mps2", "any"}},
                  "log": {... the same ...}}}
 
-``rates`` are ``failure_pct``, ``collision_pct``, ``offroad_pct``, ``near_miss_pct`` (percent of
-the slice's segments) and ``progress_ratio_mean`` (route progress over the expert's, a ratio);
-None for an empty slice.
+``rates`` are every figure of :func:`bcsac.sim.metrics.summarize` but ``episodes`` (the slice's
+``segments``), None where undefined (all of them for an empty slice; a share of no segments,
+such as ``expert_static_moved_pct`` without expert-static segments): per event
+(``failure``, ``collision``, ``at_fault``, ``rear_ended``, ``offroad``, ``red_light``,
+``near_miss``, the paper's failure first) ``{event}_pct`` (percent of the slice's segments),
+``{event}_pct_lo`` / ``{event}_pct_hi`` (its 95 % Wilson interval over segments) and
+``{event}_count``; ``progress_ratio_mean`` (per-segment route progress over the expert's, clipped
+to [0, 2], expert-static segments left out), ``progress_ratio_segments``,
+``progress_total_ratio`` (summed progress over summed expert progress), ``progress_m_sum``,
+``expert_progress_m_sum``, ``expert_static`` (segments where the expert moved < 1 m) and
+``expert_static_moved_*`` (those where the policy still moved > 1 m). docs/metrics.md defines
+them.
 """
 
 from __future__ import annotations
@@ -40,7 +49,7 @@ import torch
 
 from bcsac.datasets.io import read_manifest, write_json_atomic
 from bcsac.sim.build import iter_scene_batches
-from bcsac.sim.config import SimConfig
+from bcsac.sim.config import ObservationConfig, SimConfig
 from bcsac.sim.env import action_bounds
 from bcsac.sim.metrics import EpisodeMetrics, summarize
 from bcsac.sim.observations import Observation
@@ -76,8 +85,8 @@ ACTION_BINS = (31, 25)
 """Histogram bins over [-max_steer_rad, max_steer_rad] and [min_accel_mps2, max_accel_mps2]."""
 BOUND_TOLERANCE = 0.01
 """An action is at a bound when within this fraction of its axis' range of it."""
-RATE_KEYS = ("failure_pct", "collision_pct", "offroad_pct", "near_miss_pct",
-             "progress_ratio_mean")
+RATE_KEYS = tuple(k for k in summarize(EpisodeMetrics.empty()) if k != "episodes")
+"""The figures of a slice's ``rates``, in :func:`~bcsac.sim.metrics.summarize` order."""
 ProgressFn = Callable[[int, int], None]
 
 
@@ -209,9 +218,10 @@ def _take(metrics: EpisodeMetrics, index: torch.Tensor) -> EpisodeMetrics:
 
 
 def _rates(metrics: EpisodeMetrics) -> dict[str, float | None]:
-    """:func:`~bcsac.sim.metrics.summarize` rates, None where NaN (no segments)."""
+    """:func:`~bcsac.sim.metrics.summarize` rates, None where NaN, all None without segments."""
     summary = summarize(metrics)
-    return {k: None if math.isnan(summary[k]) else summary[k] for k in RATE_KEYS}
+    empty = metrics.failure.shape[0] == 0
+    return {k: None if empty or math.isnan(summary[k]) else summary[k] for k in RATE_KEYS}
 
 
 def summarize_slices(
@@ -242,6 +252,8 @@ class _Episodes:
     """What the batches gave: per-segment metrics (per batch) and the action tallies."""
 
     cfg: SimConfig
+    obs_cfg: ObservationConfig
+    """What the policy was trained to see (the run's)."""
     policy: list[EpisodeMetrics] = field(default_factory=list)
     logged: list[EpisodeMetrics] = field(default_factory=list)
     policy_actions: ActionTally = field(init=False)
@@ -253,7 +265,7 @@ class _Episodes:
     def add(self, scene: Scene, policy: Policy) -> None:
         """Simulate one scene batch under ``policy`` and as logged."""
         recorder = ActionRecorder(policy)
-        self.policy.append(run_episodes(scene, recorder, self.cfg).episode)
+        self.policy.append(run_episodes(scene, recorder, self.cfg, obs_cfg=self.obs_cfg).episode)
         self.policy_actions.add(recorder.take())
         self.logged.append(log_episode(scene, self.cfg))
         self.log_actions.add(scene.expert_actions[scene.has_actions].reshape(-1, 2))
@@ -261,23 +273,22 @@ class _Episodes:
     def per_segment(self, parts: list[EpisodeMetrics]) -> EpisodeMetrics:
         """(U,) metrics of every simulated segment, on the CPU (empty when none)."""
         if not parts:
-            empty = torch.zeros(0, dtype=torch.bool)
-            return EpisodeMetrics(empty, empty, empty, empty, torch.zeros(0, dtype=torch.int64),
-                                  torch.zeros(0))
+            return EpisodeMetrics.empty()
         done = concat_episodes(parts)
         return EpisodeMetrics(**{f.name: getattr(done, f.name).cpu() for f in fields(done)})
 
 
 def _simulate(
     ds: Path, split: str, union: list[str], policy: Policy, device: str, batch_size: int,
-    on_progress: ProgressFn | None,
+    on_progress: ProgressFn | None, obs_cfg: ObservationConfig,
 ) -> _Episodes:
-    """Every segment of ``union`` once, in batches of ``batch_size``."""
-    episodes = _Episodes(SimConfig())
+    """Every segment of ``union`` once, in batches of ``batch_size``, observed with
+    ``obs_cfg``."""
+    episodes = _Episodes(SimConfig(), obs_cfg)
     if not union:
         return episodes
     done = 0
-    batches = iter_scene_batches(ds, split, batch_size, union, episodes.cfg, device=device)
+    batches = iter_scene_batches(ds, split, batch_size, union, episodes.cfg, obs_cfg, device)
     for scene in batches:
         episodes.add(scene, policy)
         done += scene.batch_size
@@ -315,7 +326,8 @@ def evaluate(
         raise FileNotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
     with cpu_threads(device):
         policy = load_policy(run, device, checkpoint=checkpoint)
-        episodes = _simulate(ds, split, union, policy, device, batch_size, on_progress)
+        episodes = _simulate(ds, split, union, policy, device, batch_size, on_progress,
+                             cfg.observation)
     slices = summarize_slices(union, members, episodes.per_segment(episodes.policy),
                               episodes.per_segment(episodes.logged))
     result = {

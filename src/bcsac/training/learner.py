@@ -32,7 +32,7 @@ from bcsac.training.losses import (
     sac_critic_step_loss,
 )
 from bcsac.training.networks import Actor, BCNet, TwinCritic, polyak_update
-from bcsac.training.transitions import Transitions
+from bcsac.training.transitions import Transitions, drop_history
 
 __all__ = ["Learner", "UPDATE_KINDS"]
 
@@ -57,15 +57,16 @@ class Learner:
     ) -> None:
         self.cfg, self.device = cfg, torch.device(device)
         self.sim_cfg = sim_cfg or SimConfig()
+        self.obs_cfg = obs_cfg or cfg.observation
         torch.manual_seed(cfg.seed)
         self.counts = {kind: 0 for kind in UPDATE_KINDS}
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
         if cfg.algo == "bc":
-            self.policy: Actor | BCNet = BCNet(obs_cfg, cfg.network).to(self.device)
+            self.policy: Actor | BCNet = BCNet(self.obs_cfg, cfg.network).to(self.device)
             self.optimizers = {"bc": torch.optim.Adam(self.policy.parameters(), lr=cfg.bc_lr)}
             return
-        self.policy = self.actor = Actor(obs_cfg, cfg.network).to(self.device)
-        self.critic = TwinCritic(obs_cfg, cfg.network).to(self.device)
+        self.policy = self.actor = Actor(self.obs_cfg, cfg.network).to(self.device)
+        self.critic = TwinCritic(self.obs_cfg, cfg.network).to(self.device)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(float(cfg.alpha), device=self.device).log()
         self.log_alpha.requires_grad_(cfg.auto_alpha)
@@ -93,15 +94,27 @@ class Learner:
         """One SAC update on a rollout batch -> losses and statistics."""
         batch = batch.to(self.device)
         alpha = self.log_alpha.detach().exp()
-        critic_loss, y = sac_critic_step_loss(self.actor, self.critic, self.target_critic, batch,
-                                              alpha, self.cfg.discount, self.generator)
+        critic_loss, y = sac_critic_step_loss(
+            self.actor,
+            self.critic,
+            self.target_critic,
+            batch,
+            alpha,
+            self.cfg.discount,
+            self.generator,
+        )
         _step(self.optimizers["critic"], critic_loss)
-        actor_loss, log_prob = sac_actor_step_loss(self.actor, self.critic, batch, alpha,
-                                                   self.generator)
+        actor_loss, log_prob = sac_actor_step_loss(
+            self.actor, self.critic, batch, alpha, self.generator
+        )
         _step(self.optimizers["actor"], actor_loss)
-        out = {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
-               "q_target_mean": float(y.mean()), "entropy": float(-log_prob.mean()),
-               "alpha": float(alpha)}
+        out = {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "q_target_mean": float(y.mean()),
+            "entropy": float(-log_prob.mean()),
+            "alpha": float(alpha),
+        }
         if self.cfg.auto_alpha:
             loss = alpha_loss(self.log_alpha, log_prob, self.cfg.target_entropy)
             _step(self.optimizers["alpha"], loss)
@@ -113,7 +126,8 @@ class Learner:
     def il_update(self, batch: Transitions) -> dict[str, float]:
         """One imitation update of the actor on a demo batch."""
         batch = batch.to(self.device)
-        log_prob = self.actor.log_prob(batch.obs, batch.action)
+        obs = drop_history(batch.obs, self.obs_cfg, self.cfg.history_dropout, self.generator)
+        log_prob = self.actor.log_prob(obs, batch.action)
         loss = imitation_loss(log_prob, self.cfg.imitation_weight)
         _step(self.optimizers["il"], loss)
         self.counts["il"] += 1
@@ -123,7 +137,9 @@ class Learner:
         """One cross-entropy update of the BC network on a demo batch."""
         assert isinstance(self.policy, BCNet)
         batch = batch.to(self.device)
-        logits = self.policy(batch.obs)
+        logits = self.policy(
+            drop_history(batch.obs, self.obs_cfg, self.cfg.history_dropout, self.generator)
+        )
         target = self.policy.grid.index_of(to_env(batch.action, self.sim_cfg))
         loss = bc_loss(logits, target)
         _step(self.optimizers["bc"], loss)

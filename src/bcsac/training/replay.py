@@ -5,7 +5,7 @@ seeded uniform sampling, and a Reverb-style sample-to-insert rate limiter.
 for ``obs`` and ``next_obs``) on one device; an insert writes a whole batch with at most two slice
 copies (wrap-around), a sample gathers ``batch_size`` uniform rows with the buffer's own
 ``torch.Generator``. With the default :class:`~bcsac.sim.config.ObservationConfig` a transition
-takes about 7.2 kB (:meth:`ReplayBuffer.bytes_per_transition`): 1 M transitions are ~7 GB.
+takes about 7.5 kB (:meth:`ReplayBuffer.bytes_per_transition`): 1 M transitions are ~7.5 GB.
 
 :class:`RateLimiter` counts inserts and samples like DeepMind Reverb's ``SampleToInsertRatio``:
 with ``excess = spi * (inserts - min_size_to_sample) - samples``,

@@ -3,7 +3,8 @@
 **Data.** The training bucket (``train_on``) of the dataset's train split feeds both sides:
 
 - demo workers (:class:`~bcsac.training.demos.DemoWorker`) replay the logged segments' inferred
-  actions through the simulator and fill the demo replay (bc-sac, bc) with transitions in the
+  actions through the simulator, a share of the episodes perturbed and labelled by the log
+  tracker (``demo_*`` fields), and fill the demo replay (bc-sac, bc) with transitions in the
   same format as the rollouts (observation, unit action, reward, next observation);
 - rollout workers (:mod:`bcsac.training.engines`: in this process, worker processes, or Ray
   actors) drive the current stochastic actor in the simulator and fill the rollout replay
@@ -44,7 +45,7 @@ from bcsac.training.checkpoint import (
 )
 from bcsac.training.collect import EpisodeStats
 from bcsac.training.config import TrainConfig
-from bcsac.training.demos import DemoWorker
+from bcsac.training.demos import DemoNoise, DemoWorker
 from bcsac.training.engines import WorkerPool, WorkerSpec, make_pool
 from bcsac.training.learner import Learner
 from bcsac.training.metrics import MetricsLog
@@ -121,15 +122,31 @@ def _specs(ds: Path, ids: list[str], cfg: TrainConfig, salt: int,
     ]
 
 
-def _fill_demos(ds: Path, ids: list[str], cfg: TrainConfig,
-                obs_cfg: ObservationConfig) -> ReplayBuffer:
-    """One pass over the bucket's logged segments (or as much as the buffer holds)."""
-    demo = DemoWorker(ds, "train", ids, batch_segments=64, obs_cfg=obs_cfg, seed=cfg.seed)
+def _fill_demos(
+    ds: Path, ids: list[str], cfg: TrainConfig, obs_cfg: ObservationConfig
+) -> ReplayBuffer:
+    """``demo_passes`` passes over the bucket's logged segments (or as much as the buffer
+    holds), a share ``demo_perturb_fraction`` of the episodes perturbed (fresh noise each pass)."""
+    noise = DemoNoise(
+        perturb_fraction=cfg.demo_perturb_fraction,
+        steer_rad=cfg.demo_noise_steer_rad,
+        accel_mps2=cfg.demo_noise_accel_mps2,
+        correlation_steps=cfg.demo_noise_correlation_steps,
+    )
+    demo = DemoWorker(
+        ds, "train", ids, batch_segments=64, obs_cfg=obs_cfg, seed=cfg.seed, noise=noise
+    )
     buffer = ReplayBuffer(cfg.demo_capacity, obs_cfg, seed=cfg.seed + 2)
-    while demo.epoch == 0 and buffer.inserted < min(cfg.demo_capacity,
-                                                    demo.transitions_per_epoch):
+    wanted = min(cfg.demo_capacity, cfg.demo_passes * demo.transitions_per_epoch)
+    while demo.epoch < cfg.demo_passes and buffer.inserted < wanted:
         buffer.insert(demo.next_chunk())
-    log.info("demo replay: %d transitions from %d segments", len(buffer), len(demo.segment_ids))
+    log.info(
+        "demo replay: %d transitions from %d segments, %d of %d episodes perturbed",
+        len(buffer),
+        len(demo.segment_ids),
+        demo.perturbed_episodes,
+        demo.episodes,
+    )
     return buffer
 
 
@@ -138,7 +155,7 @@ class _Loop:
 
     def __init__(self, run: Path, ds: Path, cfg: TrainConfig, device: str) -> None:
         self.run, self.cfg = run, cfg
-        self.obs_cfg = ObservationConfig()
+        self.obs_cfg = cfg.observation
         self.ids = training_segments(ds, cfg.train_on)
         self.learner = Learner(cfg, self.obs_cfg, device)
         self.rl = cfg.algo != "bc"

@@ -14,12 +14,12 @@ critic bootstraps through it). Collectors may set it on a collision or off-road 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 
 from bcsac.sim.config import ObservationConfig, SimConfig
-from bcsac.sim.observations import Observation, observation_shapes
+from bcsac.sim.observations import Observation, ego_layout, observation_shapes
 from bcsac.training.actions import to_unit
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
     "cat_observations",
     "clip_unit",
     "concat",
+    "drop_history",
     "empty_observation",
     "index_observation",
     "unit_actions",
@@ -53,6 +54,21 @@ def unit_actions(env_actions: torch.Tensor, sim_cfg: SimConfig) -> torch.Tensor:
 def cat_observations(parts: Sequence[Observation]) -> Observation:
     """Observations of (N_i, ...) rows -> one of (sum N_i, ...) rows, in order."""
     return Observation(**{n: torch.cat([getattr(p, n) for p in parts]) for n in OBS_FIELDS})
+
+
+def drop_history(
+    obs: Observation, obs_cfg: ObservationConfig, share: float, generator: torch.Generator
+) -> Observation:
+    """``obs`` with the ego-history features of a random ``share`` of its rows zeroed (the
+    copycat guard of imitation: the policy also learns to act without its own past motion)."""
+    history = ego_layout(obs_cfg)["history"]
+    if share <= 0.0 or history.start == history.stop:
+        return obs
+    n = obs.ego.shape[0]
+    keep = torch.rand(n, generator=generator, device=generator.device) >= share
+    mask = torch.ones_like(obs.ego)
+    mask[:, history] = keep.to(obs.ego.dtype)[:, None].to(mask.device)
+    return replace(obs, ego=obs.ego * mask)
 
 
 def index_observation(obs: Observation, idx: torch.Tensor) -> Observation:
