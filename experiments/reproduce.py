@@ -9,11 +9,19 @@ plus ``docs/results.md`` with the command, the budget, the machine, the table an
 shape was reached:
 
 * BC-SAC's Top1 failure rate <= 0.7 x BC's and <= SAC's (trained on All and on Top10), and
-* BC-SAC's route progress on All >= 0.85 of the expert's (the progress ratio is policy / expert).
+* BC-SAC's route progress on All >= 0.85 of the expert's (the progress ratio is policy / expert);
+
+and the bar imitation has to clear first: BC trained on All fails <= 10 % of the All test slice,
+at fault in <= 5 %, with total progress >= 90 % of the expert's.
+
+The default corpus (288 two-minute logs, vehicle-day split with 30 % test) gives >= 1000 test
+segments, so that rates near 10 % have a 95 % interval of about +-2 points; the script stops
+when the test split is smaller than ``--min-test`` or Top1 holds fewer than 10 test segments.
 
 Usage:
   python experiments/reproduce.py --cache /tmp/repro [--steps 2000] [--seeds 0 1 2]
-      [--logs 64] [--parallel 2] [--doc docs/results.md] [--train-on all top10] [--append]
+      [--logs 288] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
+      [--algos bc sac bc-sac] [--append] [--min-test 1000]
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from bcsac.difficulty import pipeline as stages
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.pipeline import ingest
 from bcsac.inverse_dynamics.pipeline import infer_actions
+from bcsac.sim.selection import bucket_members, split_segment_ids
 from bcsac.synth import SynthConfig
 from bcsac.synth.corpus import write_corpus
 from bcsac.training.config import TrainConfig
@@ -65,6 +74,18 @@ def make_dataset(root: Path, logs: int) -> Path:
     stages.bucket(ds)
     (ds / ".complete").write_text("ok")
     return ds
+
+
+def check_scale(ds: Path, min_test: int) -> dict[str, int]:
+    """Test segments and Top1 test segments of ``ds``; SystemExit when below the minimum."""
+    n_test = len(split_segment_ids(ds, "test"))
+    n_top1 = len(bucket_members(ds, "test", "top1"))
+    if n_test < min_test or n_top1 < 10:
+        raise SystemExit(
+            f"{ds}: {n_test} test segments ({n_top1} in Top1); the evaluation needs >= "
+            f"{min_test} (and >= 10 in Top1): use more --logs, or --min-test to accept it"
+        )
+    return {"test": n_test, "top1": n_top1}
 
 
 def run_one(job: tuple[str, str, int, int, str, str]) -> dict[str, Any]:
@@ -138,11 +159,27 @@ def why_not(timings: list[dict[str, Any]], steps: int) -> str:
     )
 
 
+def bc_bar(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """The imitation bar: BC trained on All, on the All slice (pooled over seeds)."""
+    row = next((r for r in rep["rows"] if (r["algo"], r["train_on"]) == ("bc", "all")), None)
+    if row is None:
+        return []
+    fail, fault = row["failure_pct"]["all"]["mean"], row["rates_all"]["at_fault"]["mean"]
+    prog = row["progress_total_pct_all"]["mean"]
+    if None in (fail, fault, prog):
+        return []
+    return [
+        ("BC (All) fails <= 10 % on All", fail <= 10.0, f"{fail:.2f} %"),
+        ("BC (All) at fault <= 5 % on All", fault <= 5.0, f"{fault:.2f} %"),
+        ("BC (All) total progress >= 90 % of the expert's", prog >= 90.0, f"{prog:.1f} %"),
+    ]
+
+
 def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str, Any],
               timings: list[dict[str, Any]], ds: Path) -> None:
     manifest = json.loads((ds / "manifest.json").read_text())
     splits = {s: v["segments"] for s, v in manifest["splits"].items()}
-    checks = shape(rep)
+    checks = bc_bar(rep) + shape(rep)
     table = (rep_dir / "results.md").read_text().split("\n", 1)[1].strip()  # without its title
     lines = [
         "# Results: the paper's table on synthetic data", "",
@@ -183,7 +220,10 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, required=True)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--logs", type=int, default=64)
+    ap.add_argument("--logs", type=int, default=288)
+    ap.add_argument("--min-test", type=int, default=1000,
+                    help="fewest test segments to evaluate on (the test split's size)")
+    ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--doc", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--train-on", nargs="+", default=list(TRAIN_ON), choices=TRAIN_ON)
@@ -192,8 +232,9 @@ def main() -> None:
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     ds = make_dataset(args.cache, args.logs)
+    print("evaluation scale:", check_scale(ds, args.min_test))
     runs = args.cache / f"runs-{args.steps}"
-    jobs = [(a, t, s, args.steps, str(ds), str(runs)) for t in args.train_on for a in ALGOS
+    jobs = [(a, t, s, args.steps, str(ds), str(runs)) for t in args.train_on for a in args.algos
             for s in args.seeds]
     with ProcessPoolExecutor(args.parallel) as pool:
         timings = list(pool.map(run_one, jobs))
@@ -203,7 +244,7 @@ def main() -> None:
     rep = report([Path(t["run"]) for t in timings], rep_dir)
     write_doc(args.doc, args, rep_dir, rep, timings, ds)
     print((rep_dir / "results.md").read_text())
-    for what, ok, nums in shape(rep):
+    for what, ok, nums in bc_bar(rep) + shape(rep):
         print(f"{'met' if ok else 'NOT MET'}: {what} ({nums})")
 
 

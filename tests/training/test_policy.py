@@ -70,10 +70,44 @@ def test_bc_policy_takes_the_argmax_grid_action(tiny_scene: Scene) -> None:
         last.weight.zero_()
         last.bias.zero_()
         last.bias[15 * 7 + 5] = 10.0  # steer 0 rad, accel 2 m/s^2
-    rollout = run_episodes(tiny_scene, NetworkPolicy(net, name="bc"), obs_cfg=OBS_CFG)
+    rollout = run_episodes(
+        tiny_scene, NetworkPolicy(net, name="bc", bc_action="argmax"), obs_cfg=OBS_CFG
+    )
     speed = rollout.ego[:, :, 3]
     n, dt = tiny_scene.num_steps, tiny_scene.dt_s
     torch.testing.assert_close(speed[0, -1] - speed[0, 0], torch.tensor(2.0 * n * dt))
     # segment 1 starts reversing: the first step stops it (no reversing), then it speeds up
     assert speed[1, 0] < 0 and speed[1, 1] == 0
     torch.testing.assert_close(speed[1, -1], torch.tensor(2.0 * (n - 1) * dt))
+
+
+def _two_bin_net() -> BCNet:
+    """A BCNet whose softmax is 3/4 on (0 rad, 0 m/s^2) and 1/4 on (0.04 rad, 2 m/s^2)."""
+    torch.manual_seed(3)
+    net = BCNet(OBS_CFG, NET_CFG)
+    last = net.head[-1]
+    assert isinstance(last, torch.nn.Linear)
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-1e4)
+        last.bias[15 * 7 + 4] = float(torch.log(torch.tensor(3.0)))
+        last.bias[16 * 7 + 5] = 0.0
+    return net
+
+
+def test_bc_actions_mean_argmax_and_sample(tiny_scene: Scene) -> None:
+    net = _two_bin_net()
+    sim = Simulator(tiny_scene, obs_cfg=OBS_CFG)
+    obs = sim.reset()
+    assert obs is not None
+    x = obs.to("cpu")
+    torch.testing.assert_close(net.act(x, "mean"), torch.tensor([[0.01, 0.5]]).expand(2, 2))
+    torch.testing.assert_close(net.act(x, "argmax"), torch.zeros(2, 2))
+    draws = torch.cat([net.act(x, "sample", torch.Generator().manual_seed(s)) for s in range(200)])
+    fast = (draws[:, 1] == 2.0).float().mean()
+    assert set(draws[:, 1].tolist()) == {0.0, 2.0} and 0.15 < fast < 0.35
+    with pytest.raises(ValueError, match="argmax, mean or sample"):
+        net.act(x, "median")
+    a = NetworkPolicy(net, name="bc", bc_action="sample", seed=1).act(tiny_scene, 0, sim.ego, obs)
+    b = NetworkPolicy(net, name="bc", bc_action="sample", seed=1).act(tiny_scene, 0, sim.ego, obs)
+    assert torch.equal(a, b)  # seeded

@@ -141,5 +141,10 @@ def load_policy(
     net.load_state_dict(state["policy"])
     net.eval()
     return NetworkPolicy(
-        net, name=cfg.algo, sim_cfg=SimConfig(), deterministic=deterministic, seed=cfg.seed
+        net,
+        name=cfg.algo,
+        sim_cfg=SimConfig(),
+        deterministic=deterministic,
+        seed=cfg.seed,
+        bc_action=cfg.bc_action,
     )

@@ -174,6 +174,10 @@ class TrainConfig:
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     """What the policy sees (a nested ``[train.observation]`` table); recorded in the run, and
     ``bcsac evaluate`` drives the policy with the same."""
+    bc_action: str = "mean"
+    """How the BC policy drives from its 217-class softmax: mean (the probability-weighted
+    average of the bins' actions), argmax (the most likely bin) or sample (a bin drawn from the
+    softmax, seeded)."""
     history_dropout: float = 0.5
     """Share of imitation (BC and bc-sac's IL) samples whose ego-history features are zeroed, so
     the policy cannot lean on its own past motion alone (the copycat problem of imitation)."""
@@ -185,6 +189,8 @@ class TrainConfig:
         obs: Any = self.observation
         if isinstance(obs, dict):
             object.__setattr__(self, "observation", from_mapping(ObservationConfig, obs))
+        if self.bc_action not in ("mean", "argmax", "sample"):
+            raise ValueError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
         if not 0.0 <= self.history_dropout <= 1.0:
             raise ValueError(f"history_dropout must be in [0, 1], not {self.history_dropout}")
         self._check_demos()

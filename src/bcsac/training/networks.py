@@ -113,6 +113,24 @@ class BCNet(nn.Module):
         """(B, num_classes) logits (217 by default)."""
         return self.head(self.encoder(obs))
 
+    def act(
+        self, obs: Observation, how: str = "mean", generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """(B, 2) env actions from the logits: ``argmax`` (the most likely bin), ``mean`` (the
+        expectation of the bins' actions under the softmax: between bins, so a 2 m/s^2 grid can
+        still ask for 0.5 m/s^2) or ``sample`` (a bin drawn from the softmax)."""
+        logits = self(obs)
+        if how == "argmax":
+            index = logits.argmax(dim=-1)
+        elif how == "sample":
+            index = torch.multinomial(logits.softmax(dim=-1), 1, generator=generator)[:, 0]
+        elif how == "mean":
+            every = self.grid.actions_of(torch.arange(self.grid.num_classes, device=logits.device))
+            return logits.softmax(dim=-1) @ every.to(logits.dtype)
+        else:
+            raise ValueError(f"BC action must be argmax, mean or sample, not {how!r}")
+        return self.grid.actions_of(index, dtype=logits.dtype)
+
 
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:

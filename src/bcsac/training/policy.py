@@ -37,6 +37,7 @@ class NetworkPolicy:
         sim_cfg: SimConfig | None = None,
         deterministic: bool = True,
         seed: int = 0,
+        bc_action: str = "mean",
     ) -> None:
         if not isinstance(net, Actor | BCNet):
             raise TypeError(f"NetworkPolicy drives an Actor or a BCNet, not {type(net).__name__}")
@@ -45,6 +46,8 @@ class NetworkPolicy:
         self.sim_cfg = sim_cfg or SimConfig()
         self.deterministic = deterministic
         self.seed = seed
+        self.bc_action = bc_action
+        """How a BCNet picks its action (:meth:`BCNet.act`: mean, argmax or sample)."""
         self._generator: torch.Generator | None = None
 
     def _device(self) -> torch.device:
@@ -63,8 +66,8 @@ class NetworkPolicy:
         with torch.inference_mode():
             x = obs.to(self._device())
             if isinstance(self.net, BCNet):
-                index = self.net(x).argmax(dim=-1)
-                env = self.net.grid.actions_of(index, dtype=obs.ego.dtype)
+                gen = self.generator() if self.bc_action == "sample" else None
+                env = self.net.act(x, self.bc_action, gen)
             elif self.deterministic:
                 env = to_env(self.net.mean_action(x), self.sim_cfg)
             else:
