@@ -1,7 +1,7 @@
 # bcsac: `make demo` runs the whole pipeline on the built-in synthetic sample (a simulated policy
 # table, $(DEMO)/scene.png, difficulty labels / model / scores, the bucket table with
-# $(DEMO)/ds/plots/buckets.png, a short BC-SAC and BC training, their evaluation and the results
-# table in $(DEMO)/report/), `make test` runs the tests.
+# $(DEMO)/ds/plots/buckets.png, the log tracker, a BC training on perturbed demonstrations, its
+# evaluation and the results table in $(DEMO)/report/), `make test` runs the tests.
 # Both build .venv first when it is missing or pyproject.toml changed.
 
 PYTHON ?= python3
@@ -39,11 +39,10 @@ demo: $(STAMP)
 	$(BIN)/bcsac difficulty train $(DEMO)/ds
 	$(BIN)/bcsac difficulty score $(DEMO)/ds
 	$(BIN)/bcsac bucket $(DEMO)/ds --top 10
-	$(BIN)/bcsac train $(DEMO)/ds --algo bc-sac --train-on all --steps 500 --out $(DEMO)/runs/bc-sac
-	$(BIN)/bcsac train $(DEMO)/ds --algo bc --train-on all --steps 500 --out $(DEMO)/runs/bc
-	$(BIN)/bcsac evaluate $(DEMO)/runs/bc-sac
+	$(BIN)/bcsac simulate $(DEMO)/ds --split test --policy tracker --policy idm
+	$(BIN)/bcsac train $(DEMO)/ds --algo bc --train-on all --steps 3000 --out $(DEMO)/runs/bc
 	$(BIN)/bcsac evaluate $(DEMO)/runs/bc
-	$(BIN)/bcsac report $(DEMO)/runs/bc-sac $(DEMO)/runs/bc --out $(DEMO)/report
+	$(BIN)/bcsac report $(DEMO)/runs/bc --out $(DEMO)/report
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

@@ -65,7 +65,7 @@ def make_dataset(root: Path, logs: int) -> Path:
     shutil.rmtree(ds, ignore_errors=True)
     synth = SynthConfig(seed=7, num_logs=logs, minutes=2.0, hazard_rate_per_min=6.0,
                         num_vehicles=8, num_days=max(logs // 8, 1))
-    write_corpus(root / "logs", synth, "mcap")
+    write_corpus(root / "logs", synth, "mcap", workers=2)
     ingest(root / "logs", ds, IngestConfig(max_agents=32, test_fraction=0.3), workers=2)
     infer_actions(ds, workers=2)
     stages.label(ds)

@@ -144,12 +144,15 @@ def synth(
     hazards: Annotated[
         float | None, typer.Option("--hazard-rate", help="Designed hazards per minute.")
     ] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", "-j", min=1, help="Processes generating logs (same logs).")
+    ] = 1,
     cfg_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
     """Generate synthetic driving logs (roads, lights, traffic, rare hazards) in bcsac's formats.
 
-    Example:  bcsac synth logs/ --logs 8 --minutes 1 --format parquet --seed 3
+    Example:  bcsac synth logs/ --logs 8 --minutes 1 --format parquet --seed 3 --workers 2
     """
     from bcsac.synth import SynthConfig
     from bcsac.synth.corpus import write_corpus
@@ -162,7 +165,7 @@ def synth(
     with _progress() as progress:
         task = progress.add_task("synth", total=cfg.num_logs)
         files = write_corpus(
-            out, cfg, fmt, lambda done, total: progress.update(task, completed=done)
+            out, cfg, fmt, lambda done, total: progress.update(task, completed=done), workers
         )
     console.print(f"wrote {len(files)} file(s) for {cfg.num_logs} log(s) under {out}")
 

@@ -60,7 +60,7 @@ def _local(xy: np.ndarray, ego: np.ndarray) -> np.ndarray:
 
 def test_shapes_and_feature_sizes(tiny_scene: Scene) -> None:
     assert (EGO_FEATURES, AGENT_FEATURES, ROAD_FEATURES, LIGHT_FEATURES, ROUTE_FEATURES) == (
-        31,
+        35,
         12,
         9,
         6,
@@ -276,6 +276,10 @@ def test_ego_token_route_lead_and_history_by_hand(tiny_scene: Scene) -> None:
     np.testing.assert_allclose(g["route"][0, 3:], probes.ravel(), atol=1e-5)
     # lead: gap 6.7 - (4.5 + 4) / 2 m, its speed 3 m/s, closing at 2 m/s
     np.testing.assert_allclose(g["lead"][0], [1.0, 2.45 / 50, 3.0 / 20, 2.0 / 20], atol=1e-6)
+    np.testing.assert_allclose(g["follower"][0], [0.0, 60 / 50, 0.0, 0.0], atol=1e-6)  # none
+    # from 20 m further on, agent 1 is the follower: 13.3 m behind, 2 m/s slower (opening)
+    behind = _ego_groups(observe(tiny_scene, 0, _state([[25.3, 0.4, 0.0, 5.0]] * 2), CFG), CFG)
+    np.testing.assert_allclose(behind["follower"][0], [1.0, 9.05 / 50, 0.15, -0.1], atol=1e-6)
     # constant-speed backfill: 0.5, 1, 1.5 s ago the ego was 2.5, 5, 7.5 m behind, at 5 m/s
     hist = np.array([[-0.25, 0.0, 0.25], [-0.5, 0.0, 0.25], [-0.75, 0.0, 0.25]])
     np.testing.assert_allclose(g["history"][0], hist.ravel(), atol=1e-6)
@@ -323,13 +327,14 @@ def test_history_is_the_simulated_past_in_the_current_frame(tiny_scene: Scene) -
 
 def test_lead_matches_brute_force_on_synthetic_logs(train_scene: Scene) -> None:
     cfg = ObservationConfig(num_agents=train_scene.agent_xy.shape[1])  # every agent is observed
-    for t in (10, 80):
+    for t, side in ((10, 1.0), (80, 1.0), (10, -1.0), (80, -1.0)):
         ego = train_scene.ego_log[:, t]
-        lead = _ego_groups(observe(train_scene, t, ego, cfg), cfg)["lead"]
+        group = "lead" if side > 0 else "follower"
+        lead = _ego_groups(observe(train_scene, t, ego, cfg), cfg)[group]
         e = _np(ego)
         for b in range(train_scene.batch_size):
             ok = _np(train_scene.agent_valid[b, :, t]).astype(bool)
-            rel = _local(_np(train_scene.agent_xy[b, :, t])[ok], e[b])
+            rel = _local(_np(train_scene.agent_xy[b, :, t])[ok], e[b]) * np.array([side, 1.0])
             size = _np(train_scene.agent_size[b])[ok]
             corridor = (rel[:, 0] > 0) & (np.abs(rel[:, 1]) < 1.5 + size[:, 1] / 2)
             gap = np.maximum(rel[:, 0] - (_np(train_scene.ego_size[b, 0]) + size[:, 0]) / 2, 0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -145,3 +146,15 @@ def test_other_layouts_generate(cross_roads: int) -> None:
     )
     assert log.tracks.is_ego.sum() == 1
     assert (len(log.lights.light_id) > 0) == (cross_roads > 0)
+
+
+def test_worker_processes_write_the_same_corpus(tmp_path: Path) -> None:
+    from bcsac.synth.corpus import write_corpus
+
+    cfg = SynthConfig(seed=4, num_logs=2, minutes=0.1)
+    one = write_corpus(tmp_path / "one", cfg, "mcap")
+    two = write_corpus(tmp_path / "two", cfg, "mcap", workers=2)
+    assert [p.relative_to(tmp_path / "one") for p in one] == [
+        p.relative_to(tmp_path / "two") for p in two
+    ]
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(one, two, strict=True))

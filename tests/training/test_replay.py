@@ -97,6 +97,24 @@ def test_sampling_is_seeded_and_resumable() -> None:
 
 def test_bytes_per_transition_default() -> None:
     assert 7_400 < ReplayBuffer.bytes_per_transition() < 7_700  # observation v2: 7,541 B
+    half = ReplayBuffer.bytes_per_transition(store_next_obs=False)
+    assert half < 0.51 * ReplayBuffer.bytes_per_transition()
+
+
+def test_a_demo_buffer_keeps_obs_and_actions_only() -> None:
+    """Without next observations the same rows come back, with obs standing in for next_obs."""
+    full, lean = (
+        ReplayBuffer(20, SMALL, seed=4),
+        ReplayBuffer(20, SMALL, seed=4, store_next_obs=False),
+    )
+    for buf in (full, lean):
+        buf.insert(_rows(0, 12))
+    assert not any(k.startswith("next_obs") for k in lean.state_dict()["data"])
+    a, b = full.sample(32), lean.sample(32)
+    assert torch.equal(a.reward, b.reward) and torch.equal(a.action, b.action)
+    for name in SMALL_FIELDS:
+        assert torch.equal(getattr(a.obs, name), getattr(b.obs, name))
+    assert b.next_obs is b.obs
 
 
 def _drive(limiter: RateLimiter, chunk: int, batch: int, rounds: int) -> list[float]:

@@ -60,7 +60,9 @@ sin of the route direction in the ego frame."""
 def ego_layout(cfg: ObservationConfig) -> dict[str, slice]:
     """Where each group of the ego token lies: base, history (x, y / history_scale, speed /
     speed_scale per past state, nearest first), route (:data:`ROUTE_POSE`, then x, y /
-    position_scale of the route at each ``route_probe_m``), lead (:data:`LEAD_FEATURES`), light
+    position_scale of the route at each ``route_probe_m``), lead (:data:`LEAD_FEATURES`), follower
+    (the same for the nearest agent behind the ego in its corridor: gap behind, its speed, how
+    fast it closes in), light
     (present, distance along the route / position_scale (the horizon when absent), one-hot
     LightState of the nearest light on the route ahead)."""
     sizes = {
@@ -68,6 +70,7 @@ def ego_layout(cfg: ObservationConfig) -> dict[str, slice]:
         "history": 3 * cfg.history_steps,
         "route": ROUTE_POSE + 2 * len(cfg.route_probe_m),
         "lead": LEAD_FEATURES,
+        "follower": LEAD_FEATURES,
         "light": 2 + NUM_LIGHT_STATES,
     }
     out, start = {}, 0
@@ -83,7 +86,7 @@ def ego_features(cfg: ObservationConfig) -> int:
 
 
 EGO_FEATURES = ego_features(ObservationConfig())
-"""Width of the ego token with the default :class:`ObservationConfig` (31)."""
+"""Width of the ego token with the default :class:`ObservationConfig` (35)."""
 AGENT_FEATURES = 8 + NUM_AGENT_TYPES
 """x, y (/ position_scale), cos, sin of the relative heading, relative vx, vy (/ speed_scale),
 length, width (/ size_scale), one-hot AgentType (4): 12."""
@@ -306,6 +309,7 @@ class Observer:
                 self._history(past, frame),
                 self._route_features(frame, a_idx, direction, s_ego),
                 self._lead(agents, agents_mask, ego_state),
+                self._lead(agents, agents_mask, ego_state, side=-1.0),
                 self._light_on_route(lights, lights_mask, route, route_mask, route_idx, s_ego),
             ],
             dim=-1,
@@ -429,11 +433,12 @@ class Observer:
         return torch.cat([xy, speed], dim=-1).reshape(past.shape[0], -1)
 
     def _lead(
-        self, agents: torch.Tensor, mask: torch.Tensor, ego_state: torch.Tensor
+        self, agents: torch.Tensor, mask: torch.Tensor, ego_state: torch.Tensor, side: float = 1.0
     ) -> torch.Tensor:
-        """(B, LEAD_FEATURES) of the nearest of the K observed agents in the ego's corridor."""
+        """(B, LEAD_FEATURES) of the nearest of the K observed agents in the ego's corridor,
+        ahead of it (``side`` 1: the lead) or behind it (``side`` -1: the follower)."""
         cfg = self.cfg
-        x, y = agents[..., 0] * cfg.position_scale_m, agents[..., 1] * cfg.position_scale_m
+        x, y = agents[..., 0] * (side * cfg.position_scale_m), agents[..., 1] * cfg.position_scale_m
         length, width = agents[..., 6] * cfg.size_scale_m, agents[..., 7] * cfg.size_scale_m
         in_lane = mask & (x > 0) & (y.abs() < cfg.corridor_half_width_m + 0.5 * width)
         gap = (x - 0.5 * (self._ego_length[:, None] + length)).clamp(min=0.0)
@@ -443,7 +448,8 @@ class Observer:
         rel_vx = agents[..., 4].gather(1, lead[:, None])[:, 0] * cfg.speed_scale_mps * present
         speed = (ego_state[:, 3] + rel_vx) * present
         gap_m = torch.where(present, gap_m, torch.full_like(gap_m, cfg.horizon_m))
-        feats = [present.to(agents.dtype), gap_m / cfg.position_scale_m, speed, -rel_vx]
+        closing = -side * rel_vx
+        feats = [present.to(agents.dtype), gap_m / cfg.position_scale_m, speed, closing]
         feats[2:] = [f / cfg.speed_scale_mps for f in feats[2:]]
         return torch.stack(feats, dim=-1)
 

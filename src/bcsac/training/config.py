@@ -130,8 +130,11 @@ class TrainConfig:
     """Rollout transitions collected before the first RL update."""
     replay_capacity: int = 50_000
     """Rollout replay buffer size (transitions; about 7.5 kB each with the default observation)."""
-    demo_capacity: int = 50_000
-    """Demo replay buffer size; filled from the training bucket's logged segments."""
+    demo_capacity: int = 500_000
+    """Demo replay buffer size (transitions; observations only, about 3.8 kB each with the
+    default observation: 1.9 GB when full); filled from the training bucket's logged segments,
+    ``demo_passes`` times. At 50,000 a corpus of 350 train segments already lost half of its
+    second pass."""
     demo_passes: int = 2
     """Passes over the training bucket's segments that fill the demo replay (up to
     ``demo_capacity``), each with fresh seeded noise: every pass perturbs other episodes, in
@@ -178,9 +181,11 @@ class TrainConfig:
     """How the BC policy drives from its 217-class softmax: mean (the probability-weighted
     average of the bins' actions), argmax (the most likely bin) or sample (a bin drawn from the
     softmax, seeded)."""
-    history_dropout: float = 0.5
+    history_dropout: float = 0.0
     """Share of imitation (BC and bc-sac's IL) samples whose ego-history features are zeroed, so
-    the policy cannot lean on its own past motion alone (the copycat problem of imitation)."""
+    the policy cannot lean on its own past motion alone (the copycat problem of imitation). Off
+    by default: the perturbed demonstrations already break the copy (their labels are not the
+    executed actions), and 0.5 measured worse (docs/results.md)."""
 
     def __post_init__(self) -> None:
         net: Any = self.network

@@ -35,11 +35,14 @@ __all__ = ["RateLimiter", "ReplayBuffer"]
 log = logging.getLogger(__name__)
 
 
-def _field_specs(obs_cfg: ObservationConfig) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """Per stored field name: its per-row shape and dtype."""
+def _field_specs(
+    obs_cfg: ObservationConfig, next_obs: bool = True
+) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """Per stored field name: its per-row shape and dtype (without ``next_obs.*`` if not
+    ``next_obs``)."""
     specs: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
     shapes = observation_shapes(obs_cfg)
-    for prefix in ("obs", "next_obs"):
+    for prefix in ("obs", "next_obs") if next_obs else ("obs",):
         for name, shape in shapes.items():
             dtype = torch.bool if name.endswith("_mask") else torch.float32
             specs[f"{prefix}.{name}"] = (shape, dtype)
@@ -49,25 +52,32 @@ def _field_specs(obs_cfg: ObservationConfig) -> dict[str, tuple[tuple[int, ...],
     return specs
 
 
-def _flatten(tr: Transitions) -> dict[str, torch.Tensor]:
+def _flatten(tr: Transitions, next_obs: bool = True) -> dict[str, torch.Tensor]:
     out = {f"obs.{n}": getattr(tr.obs, n) for n in OBS_FIELDS}
-    out.update({f"next_obs.{n}": getattr(tr.next_obs, n) for n in OBS_FIELDS})
+    if next_obs:
+        out.update({f"next_obs.{n}": getattr(tr.next_obs, n) for n in OBS_FIELDS})
     out.update(action=tr.action, reward=tr.reward, terminal=tr.terminal)
     return out
 
 
 def _unflatten(rows: dict[str, torch.Tensor]) -> Transitions:
+    obs = Observation(**{n: rows[f"obs.{n}"] for n in OBS_FIELDS})
+    has_next = f"next_obs.{OBS_FIELDS[0]}" in rows
     return Transitions(
-        obs=Observation(**{n: rows[f"obs.{n}"] for n in OBS_FIELDS}),
+        obs=obs,
         action=rows["action"],
         reward=rows["reward"],
-        next_obs=Observation(**{n: rows[f"next_obs.{n}"] for n in OBS_FIELDS}),
+        next_obs=Observation(**{n: rows[f"next_obs.{n}"] for n in OBS_FIELDS}) if has_next else obs,
         terminal=rows["terminal"],
     )
 
 
 class ReplayBuffer:
-    """A FIFO ring of at most ``capacity`` transitions on ``device``, sampled uniformly."""
+    """A FIFO ring of at most ``capacity`` transitions on ``device``, sampled uniformly.
+
+    With ``store_next_obs`` False (a demo replay: imitation reads only obs and action) the
+    next observations are not stored, which halves the memory; a sampled batch then carries its
+    ``obs`` as ``next_obs``."""
 
     def __init__(
         self,
@@ -75,13 +85,15 @@ class ReplayBuffer:
         obs_cfg: ObservationConfig | None = None,
         seed: int = 0,
         device: torch.device | str = "cpu",
+        store_next_obs: bool = True,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, not {capacity}")
         self.capacity = capacity
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.device = torch.device(device)
-        self._specs = _field_specs(self.obs_cfg)
+        self.store_next_obs = store_next_obs
+        self._specs = _field_specs(self.obs_cfg, store_next_obs)
         self._data = {
             name: torch.zeros((capacity, *shape), dtype=dtype, device=self.device)
             for name, (shape, dtype) in self._specs.items()
@@ -99,10 +111,12 @@ class ReplayBuffer:
         return self._size
 
     @staticmethod
-    def bytes_per_transition(obs_cfg: ObservationConfig | None = None) -> int:
+    def bytes_per_transition(
+        obs_cfg: ObservationConfig | None = None, store_next_obs: bool = True
+    ) -> int:
         """Storage of one transition in bytes."""
         total = 0
-        for shape, dtype in _field_specs(obs_cfg or ObservationConfig()).values():
+        for shape, dtype in _field_specs(obs_cfg or ObservationConfig(), store_next_obs).values():
             n = 1
             for s in shape:
                 n *= s
@@ -115,7 +129,7 @@ class ReplayBuffer:
         n = tr.num
         if n == 0:
             return
-        rows = _flatten(tr)
+        rows = _flatten(tr, self.store_next_obs)
         keep = min(n, self.capacity)
         start = (self._pos + n - keep) % self.capacity
         first = min(keep, self.capacity - start)

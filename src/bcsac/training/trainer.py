@@ -136,7 +136,7 @@ def _fill_demos(
     demo = DemoWorker(
         ds, "train", ids, batch_segments=64, obs_cfg=obs_cfg, seed=cfg.seed, noise=noise
     )
-    buffer = ReplayBuffer(cfg.demo_capacity, obs_cfg, seed=cfg.seed + 2)
+    buffer = ReplayBuffer(cfg.demo_capacity, obs_cfg, seed=cfg.seed + 2, store_next_obs=False)
     wanted = min(cfg.demo_capacity, cfg.demo_passes * demo.transitions_per_epoch)
     while demo.epoch < cfg.demo_passes and buffer.inserted < wanted:
         buffer.insert(demo.next_chunk())
