@@ -14,13 +14,15 @@ shape was reached:
 and the bar imitation has to clear first: BC trained on All fails <= 10 % of the All test slice,
 at fault in <= 5 %, with total progress >= 90 % of the expert's.
 
-The default corpus (288 two-minute logs, vehicle-day split with 30 % test) gives >= 1000 test
-segments, so that rates near 10 % have a 95 % interval of about +-2 points; the script stops
-when the test split is smaller than ``--min-test`` or Top1 holds fewer than 10 test segments.
+The evaluation needs >= 1000 test segments, so that rates near 10 % have a 95 % interval of
+about +-2 points: 288 two-minute logs (vehicle-day split, 30 % of the vehicle-days for test)
+gave 858 test segments (10 in Top1), so the default is 340 logs (that split scaled up). The
+script stops when the test split is smaller than ``--min-test`` or Top1 holds fewer than 10 test
+segments.
 
 Usage:
   python experiments/reproduce.py --cache /tmp/repro [--steps 2000] [--seeds 0 1 2]
-      [--logs 288] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
+      [--logs 340] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
       [--algos bc sac bc-sac] [--append] [--min-test 1000]
 """
 
@@ -220,7 +222,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, required=True)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--logs", type=int, default=288)
+    ap.add_argument("--logs", type=int, default=340)
     ap.add_argument("--min-test", type=int, default=1000,
                     help="fewest test segments to evaluate on (the test split's size)")
     ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
