@@ -36,6 +36,7 @@ import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +102,9 @@ def run_one(job: tuple[str, str, int, int, str, str]) -> dict[str, Any]:
     t0 = time.perf_counter()
     info = train(ds, cfg, run, resume=True)
     t_train = time.perf_counter() - t0
+    if "started" in info and "finished" in info:  # a reused run: the time it took to train
+        span = datetime.fromisoformat(info["finished"]) - datetime.fromisoformat(info["started"])
+        t_train = max(t_train, span.total_seconds())
     if not (run / "eval.json").is_file():
         evaluate(run, device="cpu")
     return {"run": str(run), "train_s": t_train, "step": info["step"]}
@@ -148,13 +152,15 @@ def why_not(timings: list[dict[str, Any]], steps: int) -> str:
                and r.get("rollout_failure_pct") is not None]
     il = [r["updates_il"] for n, r in last.items() if n.startswith("bc-sac")]
     span = f"{min(rl_fail):.0f}–{max(rl_fail):.0f} %" if rl_fail else "n/a"
+    has_bc = any(n.startswith(("bc-all", "bc-top")) for n in last)
+    versus = (f" against BC's {steps} (learning rate 1e-4, batch 256). BC therefore imitates best "
+              "and fails least at this budget." if has_bc else ".")
     return (
         f"**Why not here.** At {steps} updates per run the RL part has not learnt to drive yet: "
         f"the SAC and BC-SAC policies still fail in {span} of their own training rollouts at the "
         "last log (table below), so their Q functions and policies are far from converged, and "
         f"BC-SAC has made only {min(il, default=0):.0f} imitation updates (one per 8 RL updates, "
-        f"learning rate 5e-5) against BC's {steps} (learning rate 1e-4, batch 256). BC therefore "
-        "imitates best and fails least at this budget. The paper trains on 6.4 million segments "
+        f"learning rate 5e-5){versus} The paper trains on 6.4 million segments "
         "(it does not state its number of updates); the shape it reports needs the RL part to "
         "converge, which this CPU budget does not reach. Top1 holds only a few test segments "
         "here, so its rates move in large steps."
@@ -202,7 +208,8 @@ def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str,
         "## The shape to reach", "",
     ]
     lines += [f"- {'met' if ok else '**not met**'}: {what} ({nums})" for what, ok, nums in checks]
-    if not all(ok for _, ok, _ in checks):
+    rl_runs = [t for t in timings if not Path(t["run"]).name.startswith(("bc-all", "bc-top"))]
+    if not all(ok for _, ok, _ in shape(rep)) and rl_runs:
         lines += ["", why_not(timings, args.steps)]
     lines += ["", "## Where each run stood when training stopped", "",
               "From each run's last `metrics.jsonl` row: how many updates of each kind the "
