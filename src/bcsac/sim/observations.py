@@ -24,6 +24,8 @@ import torch.nn.functional as F  # noqa: N812
 
 from bcsac.schema import AgentType, LightState, MapFeatureType
 from bcsac.sim.config import ObservationConfig
+from bcsac.sim.geometry import RouteTable
+from bcsac.sim.metrics import route_projection
 from bcsac.sim.scene import Scene
 
 __all__ = [
@@ -271,6 +273,10 @@ class Observer:
         self._light_x, self._light_y = scene.light_xy[..., 0], scene.light_xy[..., 1]
         self._light_valid = scene.light_valid
         self._light_off = self._batch * n_l
+        table = RouteTable.build(scene.route_xy, scene.route_s, scene.route_valid)
+        s_light, dist = route_projection(table, scene.light_xy)  # static: done once per scene
+        on_route = scene.light_valid & (dist <= self.cfg.light_route_m)
+        self._light_s = s_light + (~on_route) * _FAR2  # (B, L); off the route: never ahead
 
     def _pack_route(self, scene: Scene) -> None:
         xy, valid = scene.route_xy, scene.route_valid
@@ -310,7 +316,7 @@ class Observer:
                 self._route_features(frame, a_idx, direction, s_ego),
                 self._lead(agents, agents_mask, ego_state),
                 self._lead(agents, agents_mask, ego_state, side=-1.0),
-                self._light_on_route(lights, lights_mask, route, route_mask, route_idx, s_ego),
+                self._light_on_route(t, s_ego),
             ],
             dim=-1,
         )
@@ -453,31 +459,22 @@ class Observer:
         feats[2:] = [f / cfg.speed_scale_mps for f in feats[2:]]
         return torch.stack(feats, dim=-1)
 
-    def _light_on_route(
-        self,
-        lights: torch.Tensor,
-        lights_mask: torch.Tensor,
-        route: torch.Tensor,
-        route_mask: torch.Tensor,
-        route_idx: torch.Tensor,
-        s_ego: torch.Tensor,
-    ) -> torch.Tensor:
-        """(B, 2 + NUM_LIGHT_STATES) of the nearest observed light ahead of the ego within
-        ``light_route_m`` of a route point ahead (distance along the route from the ego's
-        projection)."""
+    def _light_on_route(self, t: int, s_ego: torch.Tensor) -> torch.Tensor:
+        """(B, 2 + NUM_LIGHT_STATES) of the nearest traffic light ahead along the route (of all
+        the scene's lights within ``light_route_m`` of the route polyline; their arc lengths are
+        computed once per scene), with its state at step ``t``."""
         cfg = self.cfg
-        d = (lights[:, :, None, :2] - route[:, None]) * cfg.position_scale_m  # (B, L, R, 2)
-        d2 = (d * d).sum(-1) + (~route_mask[:, None]) * _FAR2
-        d2_min, j = d2.min(dim=2)  # (B, L)
-        along = self._route_s.gather(1, route_idx).gather(1, j) - s_ego[:, None]
-        ahead = lights[..., 0] > 0
-        on = lights_mask & ahead & (d2_min < cfg.light_route_m**2) & (along < cfg.horizon_m)
-        dist, k = (along.clamp(min=0.0) + (~on) * _FAR2).min(dim=1)
+        along = self._light_s - s_ego[:, None]  # (B, L); off-route lights are ~1e30 away
+        along = along + (along <= 0) * _FAR2
+        if along.shape[1] == 0:
+            along = torch.full_like(s_ego[:, None], _FAR2)
+        dist, k = along.min(dim=1)
         present = dist < cfg.horizon_m
-        state = lights[..., 2:].gather(1, k[:, None, None].expand(-1, 1, NUM_LIGHT_STATES))[:, 0]
+        rows = (k + self._light_off[:, 0]).clamp(max=self._light_state.shape[1] - 1)
+        state = self._light_state[t].index_select(0, rows) * present[:, None]
         dist = torch.where(present, dist, torch.full_like(dist, cfg.horizon_m))
-        head = torch.stack([present.to(lights.dtype), dist / cfg.position_scale_m], dim=-1)
-        return torch.cat([head, state * present[:, None]], dim=-1)
+        head = torch.stack([present.to(state.dtype), dist / cfg.position_scale_m], dim=-1)
+        return torch.cat([head, state], dim=-1)
 
 
 def backfill_trail(ego_state: torch.Tensor, dt_s: float, cfg: ObservationConfig) -> torch.Tensor:
