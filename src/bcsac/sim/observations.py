@@ -305,7 +305,7 @@ class Observer:
         road, road_mask = self._road_points(frame)
         lights, lights_mask = self._lights(t, frame)
         route, route_mask, route_idx = self._route_points(frame)
-        a_idx, direction, s_ego = self._route_pose(frame)
+        a_idx, direction, s_ego = self._route_pose(frame, route_idx[:, 0])
         if past is None:
             past = past_states(backfill_trail(ego_state, self.dt_s, self.cfg), self.cfg)
         ego = torch.cat(
@@ -400,10 +400,13 @@ class Observer:
         xy = _rotate(rows.view(idx.shape[0], -1, 2) - frame.xy, frame.rot)
         return xy * (mask[..., None] / self.cfg.position_scale_m), mask, idx
 
-    def _route_pose(self, frame: _Frame) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The route segment the ego projects onto: (B,) index of its start point, (B, 2) unit
-        direction (scene axes; 0 on a route of one point), (B,) arc length of the projection."""
-        a_idx = (self.route_start(frame.xy)[:, 0] - 1).clamp(min=0)
+    def _route_pose(
+        self, frame: _Frame, start: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The route segment the ego projects onto, from the (B,) :meth:`route_start` index:
+        (B,) index of its start point, (B, 2) unit direction (scene axes; 0 on a route of one
+        point), (B,) arc length of the projection."""
+        a_idx = (start - 1).clamp(min=0)
         row = self._route.index_select(0, a_idx + self._route_off[:, 0])  # x y step_x step_y
         length = row[:, 2:].norm(dim=-1, keepdim=True)
         direction = row[:, 2:] / length.clamp_min(1e-6)
