@@ -95,18 +95,25 @@ def main() -> None:
         model = load_model(ds / MODEL_PATH)
         t_model = median_s(lambda: [score_segments(model, x) for x in feats], args.reps)
     threads = torch.get_num_threads()
-    print(f"{n_seg} segments (hazard-rich synthetic, 64 agents), torch threads {threads}, "
-          f"median of {args.reps}")
+    print(
+        f"{n_seg} segments (hazard-rich synthetic, 64 agents), torch threads {threads}, "
+        f"median of {args.reps}"
+    )
     print(f"scoring, features cached : {n_seg / t_score:10,.0f} segments/s")
-    print(f"scoring, cold            : {n_seg / t_cold:10,.0f} segments/s "
-          f"(computes and caches the features first)")
-    print(f"  features from Parquet  : {n_seg / t_feat:10,.0f} segments/s (1 worker), "
-          f"{n_seg / t_feat2:,.0f} (2 workers)")
+    print(
+        f"scoring, cold            : {n_seg / t_cold:10,.0f} segments/s "
+        f"(computes and caches the features first)"
+    )
+    print(
+        f"  features from Parquet  : {n_seg / t_feat:10,.0f} segments/s (1 worker), "
+        f"{n_seg / t_feat2:,.0f} (2 workers)"
+    )
     print(f"  model on features      : {n_seg / t_model:10,.0f} segments/s")
     print(f"labelling (IDM)          : {n_seg * 150 / t_label:10,.0f} ego steps/s")
     print(f"cached / cold scoring    : {t_cold / t_score:10.1f}x")
     ok = n_seg / t_score >= 5000
     print(f"target: scoring (features cached) >= 5,000 segments/s: {'PASS' if ok else 'FAIL'}")
+
 
 if __name__ == "__main__":
     main()

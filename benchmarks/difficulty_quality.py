@@ -67,17 +67,26 @@ def make_dataset(root: Path, a: argparse.Namespace) -> Path:
     logs = Path(a.logs_dir) if a.logs_dir else root / "logs"
     if not a.logs_dir:
         _generate(logs, a)
-    ingest(logs, ds, IngestConfig(max_agents=a.max_agents, test_fraction=a.test_fraction),
-           workers=a.workers)
+    ingest(
+        logs,
+        ds,
+        IngestConfig(max_agents=a.max_agents, test_fraction=a.test_fraction),
+        workers=a.workers,
+    )
     (root / ".complete").write_text("ok")
     return ds
 
 
 def _generate(out: Path, a: argparse.Namespace) -> None:
     shutil.rmtree(out, ignore_errors=True)
-    cfg = SynthConfig(seed=a.seed, num_logs=a.logs, minutes=a.minutes,
-                      hazard_rate_per_min=a.hazards, num_vehicles=a.vehicles,
-                      num_days=-(-a.logs // a.vehicles))
+    cfg = SynthConfig(
+        seed=a.seed,
+        num_logs=a.logs,
+        minutes=a.minutes,
+        hazard_rate_per_min=a.hazards,
+        num_vehicles=a.vehicles,
+        num_days=-(-a.logs // a.vehicles),
+    )
     t = time.perf_counter()
     with ProcessPoolExecutor(a.workers) as pool:
         list(pool.map(_write_one, [(cfg, i, out) for i in range(a.logs)]))
@@ -99,9 +108,11 @@ def throughput(ds: Path, cfg: DifficultyConfig, workers: int) -> dict[str, float
     big = np.tile(x, (max(1, 100_000 // max(len(x), 1)), 1))
     score_segments(model, big[:1000])
     _, t_score = _timed(score_segments, model, big)
-    return {"feature_segments_per_s": round(len(ids) / t_feat, 1),
-            f"feature_segments_per_s_{workers}_workers": round(len(ids) / t_par, 1),
-            "score_segments_per_s": round(len(big) / t_score, 1)}
+    return {
+        "feature_segments_per_s": round(len(ids) / t_feat, 1),
+        f"feature_segments_per_s_{workers}_workers": round(len(ids) / t_par, 1),
+        "score_segments_per_s": round(len(big) / t_score, 1),
+    }
 
 
 def run(a: argparse.Namespace) -> dict[str, Any]:
@@ -116,12 +127,26 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
     return {
         "segments": {s: v["segments"] for s, v in splits.items()},
         "labels": label["splits"],
-        "validation": {k: metrics[k] for k in ("roc_auc", "pr_auc", "ece", "base_rate", "n_train",
-                                                "n_val", "val_vehicle_days")},
+        "validation": {
+            k: metrics[k]
+            for k in (
+                "roc_auc",
+                "pr_auc",
+                "ece",
+                "base_rate",
+                "n_train",
+                "n_val",
+                "val_vehicle_days",
+            )
+        },
         "test": metrics.get("test"),
         "buckets": rows,
-        "seconds": {"label": round(t_label, 1), "train": round(t_train, 1),
-                    "score": round(t_score, 1), "bucket": round(t_bucket, 1)},
+        "seconds": {
+            "label": round(t_label, 1),
+            "train": round(t_train, 1),
+            "score": round(t_score, 1),
+            "bucket": round(t_bucket, 1),
+        },
         "throughput": throughput(ds, cfg, a.workers),
     }
 
@@ -145,11 +170,14 @@ def main() -> None:
     print("\nTEST split (held-out vehicle-days):")
     test = out["test"] or {}
     print(f"  ROC-AUC {test.get('roc_auc')}  PR-AUC {test.get('pr_auc')}  ECE {test.get('ece')}")
-    print(f"  base rate {test.get('base_rate')}  n={test.get('n')}  "
-          f"positives={test.get('positives')}")
+    print(
+        f"  base rate {test.get('base_rate')}  n={test.get('n')}  positives={test.get('positives')}"
+    )
     for r in out["buckets"]:
-        print(f"  {r['split']:5s} {r['bucket']:6s} segments {r['segments']:5d}  label rate "
-              f"{r['label_rate']}  x{r['rate_vs_all']}")
+        print(
+            f"  {r['split']:5s} {r['bucket']:6s} segments {r['segments']:5d}  label rate "
+            f"{r['label_rate']}  x{r['rate_vs_all']}"
+        )
     print(f"  throughput: {out['throughput']}")
 
 

@@ -67,8 +67,14 @@ def main() -> None:
         ds = make_dataset(root)
         cfg, obs_cfg = TrainConfig(), ObservationConfig()
         ids = split_segment_ids(ds, "train")
-        spec = WorkerSpec(ds=str(ds), segment_ids=tuple(ids), num_envs=args.envs, seed=0,
-                          obs_cfg=obs_cfg, net_cfg=cfg.network)
+        spec = WorkerSpec(
+            ds=str(ds),
+            segment_ids=tuple(ids),
+            num_envs=args.envs,
+            seed=0,
+            obs_cfg=obs_cfg,
+            net_cfg=cfg.network,
+        )
         actor = RolloutActor(spec)
         learner = Learner(cfg, obs_cfg)
         replay, demos = ReplayBuffer(20_000, obs_cfg), ReplayBuffer(20_000, obs_cfg, seed=1)
@@ -92,15 +98,21 @@ def main() -> None:
         t_bcsac = median_s(bc_sac, args.reps)
         t_sac = median_s(bare_sac, args.reps)
     n = args.updates
-    print(f"networks: TrainConfig() defaults, batch {cfg.batch_size}, 1 torch thread, "
-          f"median of {args.reps} x {n} updates")
+    print(
+        f"networks: TrainConfig() defaults, batch {cfg.batch_size}, 1 torch thread, "
+        f"median of {args.reps} x {n} updates"
+    )
     print(f"BC-SAC learner (8 RL : 1 IL) : {n / t_bcsac:8.1f} gradient steps/s")
     print(f"bare SAC update              : {n / t_sac:8.1f} gradient steps/s")
     ratio = t_sac / t_bcsac
-    print(f"BC-SAC / bare SAC            : {ratio:8.2f}x  (target >= 0.8: "
-          f"{'PASS' if ratio >= 0.8 else 'FAIL'})")
-    print(f"rollouts ({args.envs} envs x {steps} steps): {args.envs * steps / t_roll:8.0f} ego "
-          "steps/s")
+    print(
+        f"BC-SAC / bare SAC            : {ratio:8.2f}x  (target >= 0.8: "
+        f"{'PASS' if ratio >= 0.8 else 'FAIL'})"
+    )
+    print(
+        f"rollouts ({args.envs} envs x {steps} steps): {args.envs * steps / t_roll:8.0f} ego "
+        "steps/s"
+    )
 
 
 if __name__ == "__main__":

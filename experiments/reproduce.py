@@ -66,8 +66,14 @@ def make_dataset(root: Path, logs: int) -> Path:
         return ds
     shutil.rmtree(root / "logs", ignore_errors=True)
     shutil.rmtree(ds, ignore_errors=True)
-    synth = SynthConfig(seed=7, num_logs=logs, minutes=2.0, hazard_rate_per_min=6.0,
-                        num_vehicles=8, num_days=max(logs // 8, 1))
+    synth = SynthConfig(
+        seed=7,
+        num_logs=logs,
+        minutes=2.0,
+        hazard_rate_per_min=6.0,
+        num_vehicles=8,
+        num_days=max(logs // 8, 1),
+    )
     write_corpus(root / "logs", synth, "mcap", workers=2)
     ingest(root / "logs", ds, IngestConfig(max_agents=32, test_fraction=0.3), workers=2)
     infer_actions(ds, workers=2)
@@ -95,9 +101,16 @@ def run_one(job: tuple[str, str, int, int, str, str]) -> dict[str, Any]:
     """Train and evaluate one (algo, train_on, seed); a finished run is reused."""
     algo, train_on, seed, steps, ds, runs = job
     torch.set_num_threads(1)
-    cfg = TrainConfig(algo=algo, train_on=train_on, seed=seed, steps=steps, num_workers=0,
-                      device="cpu", checkpoint_every=max(steps // 4, 1),
-                      log_every=max(steps // 20, 1))
+    cfg = TrainConfig(
+        algo=algo,
+        train_on=train_on,
+        seed=seed,
+        steps=steps,
+        num_workers=0,
+        device="cpu",
+        checkpoint_every=max(steps // 4, 1),
+        log_every=max(steps // 20, 1),
+    )
     run = Path(runs) / f"{algo}-{train_on}-s{seed}"
     t0 = time.perf_counter()
     info = train(ds, cfg, run, resume=True)
@@ -115,46 +128,72 @@ def shape(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
     rows = {(r["algo"], r["train_on"]): r for r in rep["rows"]}
     out = []
     for train_on in sorted({r["train_on"] for r in rep["rows"]}):
-        mean = {a: rows[(a, train_on)]["failure_pct"]["top1"]["mean"] for a in ALGOS
-                if (a, train_on) in rows}
+        mean = {
+            a: rows[(a, train_on)]["failure_pct"]["top1"]["mean"]
+            for a in ALGOS
+            if (a, train_on) in rows
+        }
         if len(mean) == len(ALGOS) and None not in mean.values():
             ok = mean["bc-sac"] <= 0.7 * mean["bc"] and mean["bc-sac"] <= mean["sac"]
-            out.append((f"train {train_on}: BC-SAC Top1 <= 0.7 x BC and <= SAC", ok,
-                        f"BC-SAC {mean['bc-sac']:.2f} %, BC {mean['bc']:.2f} %, "
-                        f"SAC {mean['sac']:.2f} %"))
+            out.append(
+                (
+                    f"train {train_on}: BC-SAC Top1 <= 0.7 x BC and <= SAC",
+                    ok,
+                    f"BC-SAC {mean['bc-sac']:.2f} %, BC {mean['bc']:.2f} %, "
+                    f"SAC {mean['sac']:.2f} %",
+                )
+            )
         prog = rows.get(("bc-sac", train_on), {}).get("progress_pct_all", {}).get("mean")
         if prog is not None:
-            out.append((f"train {train_on}: BC-SAC progress on All >= 85 % of the expert's",
-                        prog >= 85.0, f"{prog:.1f} %"))
+            out.append(
+                (
+                    f"train {train_on}: BC-SAC progress on All >= 85 % of the expert's",
+                    prog >= 85.0,
+                    f"{prog:.1f} %",
+                )
+            )
     return out
 
 
 def training_end(timings: list[dict[str, Any]]) -> list[str]:
     """Markdown rows: each method's imitation / RL update counts and its last logged rollout
     failure rate and progress (the policy while training, on the training bucket)."""
-    rows = ["| run | RL updates | imitation updates | BC updates | rollout failure % (last "
-            "log) | rollout progress ratio |", "|---|---|---|---|---|---|"]
+    rows = [
+        "| run | RL updates | imitation updates | BC updates | rollout failure % (last "
+        "log) | rollout progress ratio |",
+        "|---|---|---|---|---|---|",
+    ]
     for t in timings:
         last = read_metrics(t["run"])[-1]
         fail, prog = last.get("rollout_failure_pct"), last.get("rollout_progress_ratio_mean")
-        rows.append(f"| {Path(t['run']).name} | {last['updates_rl']:.0f} | "
-                    f"{last['updates_il']:.0f} | {last['updates_bc']:.0f} | "
-                    f"{'–' if fail is None else f'{fail:.1f}'} | "
-                    f"{'–' if prog is None else f'{prog:.2f}'} |")
+        rows.append(
+            f"| {Path(t['run']).name} | {last['updates_rl']:.0f} | "
+            f"{last['updates_il']:.0f} | {last['updates_bc']:.0f} | "
+            f"{'–' if fail is None else f'{fail:.1f}'} | "
+            f"{'–' if prog is None else f'{prog:.2f}'} |"
+        )
     return rows
 
 
 def why_not(timings: list[dict[str, Any]], steps: int) -> str:
     """The measured reasons the shape was missed, from the runs' last metrics rows."""
     last = {Path(t["run"]).name: read_metrics(t["run"])[-1] for t in timings}
-    rl_fail = [r["rollout_failure_pct"] for n, r in last.items()
-               if not n.startswith("bc-all") and not n.startswith("bc-top")
-               and r.get("rollout_failure_pct") is not None]
+    rl_fail = [
+        r["rollout_failure_pct"]
+        for n, r in last.items()
+        if not n.startswith("bc-all")
+        and not n.startswith("bc-top")
+        and r.get("rollout_failure_pct") is not None
+    ]
     il = [r["updates_il"] for n, r in last.items() if n.startswith("bc-sac")]
     span = f"{min(rl_fail):.0f}–{max(rl_fail):.0f} %" if rl_fail else "n/a"
     has_bc = any(n.startswith(("bc-all", "bc-top")) for n in last)
-    versus = (f" against BC's {steps} (learning rate 1e-4, batch 256). BC therefore imitates best "
-              "and fails least at this budget." if has_bc else ".")
+    versus = (
+        f" against BC's {steps} (learning rate 1e-4, batch 256). BC therefore imitates best "
+        "and fails least at this budget."
+        if has_bc
+        else "."
+    )
     return (
         f"**Why not here.** At {steps} updates per run the RL part has not learnt to drive yet: "
         f"the SAC and BC-SAC policies still fail in {span} of their own training rollouts at the "
@@ -183,16 +222,27 @@ def bc_bar(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
     ]
 
 
-def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str, Any],
-              timings: list[dict[str, Any]], ds: Path) -> None:
+def write_doc(
+    doc: Path,
+    args: argparse.Namespace,
+    rep_dir: Path,
+    rep: dict[str, Any],
+    timings: list[dict[str, Any]],
+    ds: Path,
+) -> None:
     manifest = json.loads((ds / "manifest.json").read_text())
     splits = {s: v["segments"] for s, v in manifest["splits"].items()}
     checks = bc_bar(rep) + shape(rep)
     table = (rep_dir / "results.md").read_text().split("\n", 1)[1].strip()  # without its title
     lines = [
-        "# Results: the paper's table on synthetic data", "",
-        "Produced by:", "", "```bash",
-        "python " + " ".join(sys.argv), "```", "",
+        "# Results: the paper's table on synthetic data",
+        "",
+        "Produced by:",
+        "",
+        "```bash",
+        "python " + " ".join(sys.argv),
+        "```",
+        "",
         f"- **Budget:** {args.steps} learner updates per run (batch 64 for SAC / BC-SAC, 256 for "
         "BC; the paper's hyper-parameters otherwise, `TrainConfig` defaults), seeds "
         f"{' '.join(map(str, args.seeds))}, rollouts in the learner's process.",
@@ -201,26 +251,39 @@ def write_doc(doc: Path, args: argparse.Namespace, rep_dir: Path, rep: dict[str,
         f"- **Machine:** {platform.machine()}, {os.cpu_count()} CPUs, torch "
         f"{torch.__version__}, no GPU; {args.parallel} runs in parallel, one thread each.",
         f"- **Wall time:** {sum(t['train_s'] for t in timings) / max(len(timings), 1):.0f} s of "
-        "training per run on average.", "",
+        "training per run on average.",
+        "",
         "Progress is the route progress ratio against the expert, in %: above 100 the policy "
-        "drove farther along the route than the logged expert did in the same 10 s.", "",
-        table, "",
-        "## The shape to reach", "",
+        "drove farther along the route than the logged expert did in the same 10 s.",
+        "",
+        table,
+        "",
+        "## The shape to reach",
+        "",
     ]
     lines += [f"- {'met' if ok else '**not met**'}: {what} ({nums})" for what, ok, nums in checks]
     rl_runs = [t for t in timings if not Path(t["run"]).name.startswith(("bc-all", "bc-top"))]
     if not all(ok for _, ok, _ in shape(rep)) and rl_runs:
         lines += ["", why_not(timings, args.steps)]
-    lines += ["", "## Where each run stood when training stopped", "",
-              "From each run's last `metrics.jsonl` row: how many updates of each kind the "
-              "learner made, and the training policy's own rollouts (stochastic, on the "
-              "training bucket).", "", *training_end(timings)]
+    lines += [
+        "",
+        "## Where each run stood when training stopped",
+        "",
+        "From each run's last `metrics.jsonl` row: how many updates of each kind the "
+        "learner made, and the training policy's own rollouts (stochastic, on the "
+        "training bucket).",
+        "",
+        *training_end(timings),
+    ]
     if args.append and doc.is_file():  # a further budget: one more section of the same doc
         body = "\n".join(lines).replace("\n## ", "\n### ").split("\n", 1)[1]
         title = f"## Another budget: {args.steps} updates, seeds {' '.join(map(str, args.seeds))}"
         lines = [doc.read_text().rstrip(), "", title, body]
-    lines += ["", "Plots: `failure_vs_difficulty.png` and `actions.png` in the report folder "
-              f"(`{rep_dir}`).", ""]
+    lines += [
+        "",
+        f"Plots: `failure_vs_difficulty.png` and `actions.png` in the report folder (`{rep_dir}`).",
+        "",
+    ]
     doc.write_text("\n".join(lines))
 
 
@@ -230,21 +293,32 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--logs", type=int, default=340)
-    ap.add_argument("--min-test", type=int, default=1000,
-                    help="fewest test segments to evaluate on (the test split's size)")
+    ap.add_argument(
+        "--min-test",
+        type=int,
+        default=1000,
+        help="fewest test segments to evaluate on (the test split's size)",
+    )
     ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--doc", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--train-on", nargs="+", default=list(TRAIN_ON), choices=TRAIN_ON)
-    ap.add_argument("--append", action="store_true",
-                    help="add this budget's results as a section of --doc instead of replacing it")
+    ap.add_argument(
+        "--append",
+        action="store_true",
+        help="add this budget's results as a section of --doc instead of replacing it",
+    )
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     ds = make_dataset(args.cache, args.logs)
     print("evaluation scale:", check_scale(ds, args.min_test))
     runs = args.cache / f"runs-{args.steps}"
-    jobs = [(a, t, s, args.steps, str(ds), str(runs)) for t in args.train_on for a in args.algos
-            for s in args.seeds]
+    jobs = [
+        (a, t, s, args.steps, str(ds), str(runs))
+        for t in args.train_on
+        for a in args.algos
+        for s in args.seeds
+    ]
     with ProcessPoolExecutor(args.parallel) as pool:
         timings = list(pool.map(run_one, jobs))
     for t in timings:

@@ -32,9 +32,25 @@ num_heads = 1
 
 
 def _train(ds: Path, out: Path, cfg: Path, *extra: str) -> dict[str, object]:
-    result = runner.invoke(app, ["train", str(ds), "--out", str(out), "--steps", "12",
-                                 "--workers", "0", "--device", "cpu", "--config", str(cfg),
-                                 "--json", *extra])
+    result = runner.invoke(
+        app,
+        [
+            "train",
+            str(ds),
+            "--out",
+            str(out),
+            "--steps",
+            "12",
+            "--workers",
+            "0",
+            "--device",
+            "cpu",
+            "--config",
+            str(cfg),
+            "--json",
+            *extra,
+        ],
+    )
     assert result.exit_code == 0, result.output
     return json.loads(result.stdout)
 
@@ -49,15 +65,31 @@ def test_train_evaluate_report(sim_ds: Path, tmp_path: Path) -> None:
         assert info["status"] == "done" and info["step"] == 12
         assert info["config"]["network"]["encoder"]["d_model"] == 8  # type: ignore[index]
         runs.append(run)
-    table = runner.invoke(app, ["train", str(sim_ds), "--out", str(runs[0]), "--steps", "12",
-                                "--workers", "0", "--config", str(cfg), "--algo", "bc",
-                                "--resume"])
+    table = runner.invoke(
+        app,
+        [
+            "train",
+            str(sim_ds),
+            "--out",
+            str(runs[0]),
+            "--steps",
+            "12",
+            "--workers",
+            "0",
+            "--config",
+            str(cfg),
+            "--algo",
+            "bc",
+            "--resume",
+        ],
+    )
     assert table.exit_code == 0 and "updates" in table.stdout  # finished: a no-op
     no_buckets = runner.invoke(app, ["evaluate", str(runs[0])])
     assert no_buckets.exit_code == 2 and "bcsac bucket" in no_buckets.output
     for run in runs:
-        result = runner.invoke(app, ["evaluate", str(run), "--on", "all", "--device", "cpu",
-                                     "--json"])
+        result = runner.invoke(
+            app, ["evaluate", str(run), "--on", "all", "--device", "cpu", "--json"]
+        )
         assert result.exit_code == 0, result.output
         slices = json.loads(result.stdout)["slices"]
         assert slices["all"]["segments"] == 2 and "failure_pct" in slices["all"]["policy"]
@@ -70,11 +102,13 @@ def test_train_evaluate_report(sim_ds: Path, tmp_path: Path) -> None:
 
 
 def test_train_refuses_bad_requests(sim_ds: Path, tmp_path: Path) -> None:
-    bad_algo = runner.invoke(app, ["train", str(sim_ds), "--out", str(tmp_path / "r"),
-                                   "--algo", "ppo"])
+    bad_algo = runner.invoke(
+        app, ["train", str(sim_ds), "--out", str(tmp_path / "r"), "--algo", "ppo"]
+    )
     assert bad_algo.exit_code == 2 and "bc-sac" in bad_algo.output
-    no_buckets = runner.invoke(app, ["train", str(sim_ds), "--out", str(tmp_path / "r"),
-                                     "--train-on", "top10"])
+    no_buckets = runner.invoke(
+        app, ["train", str(sim_ds), "--out", str(tmp_path / "r"), "--train-on", "top10"]
+    )
     assert no_buckets.exit_code == 2 and "bcsac bucket" in no_buckets.output
     missing = runner.invoke(app, ["evaluate", str(tmp_path / "nothing")])
     assert missing.exit_code == 2 and "not a training run" in missing.output

@@ -772,8 +772,7 @@ def difficulty_features(
 
     cfg = _difficulty_cfg(cfg_file, overrides or [])
     report = _run_with_progress(
-        "features", lambda on_progress: features(ds, cfg, on_progress=on_progress,
-                                                 workers=workers)
+        "features", lambda on_progress: features(ds, cfg, on_progress=on_progress, workers=workers)
     )
     _print_json_or(
         as_json,
@@ -875,19 +874,27 @@ def _train_config_cls() -> type:
 
 TrainConfigOpt = Annotated[
     Path | None,
-    typer.Option("--config", help="TOML file; its \\[train] table (and \\[train.network]) sets "
-                                  "config fields."),
+    typer.Option(
+        "--config",
+        help="TOML file; its \\[train] table (and \\[train.network]) sets config fields.",
+    ),
 ]
 
 
 def _train_progress(progress: Progress, task: Any) -> Callable[[int, int, dict[str, float]], None]:
-    keys = (("critic_loss", "critic"), ("actor_loss", "actor"), ("il_loss", "il"),
-            ("bc_loss", "bc"), ("alpha", "alpha"), ("rollout_failure_pct", "fail%"),
-            ("time/updates_per_s", "upd/s"), ("time/env_steps_per_s", "env/s"))
+    keys = (
+        ("critic_loss", "critic"),
+        ("actor_loss", "actor"),
+        ("il_loss", "il"),
+        ("bc_loss", "bc"),
+        ("alpha", "alpha"),
+        ("rollout_failure_pct", "fail%"),
+        ("time/updates_per_s", "upd/s"),
+        ("time/env_steps_per_s", "env/s"),
+    )
 
     def on_progress(done: int, total: int, row: dict[str, float]) -> None:
-        shown = "  ".join(f"{label} {row[k]:.3g}" for k, label in keys
-                          if row.get(k) is not None)
+        shown = "  ".join(f"{label} {row[k]:.3g}" for k, label in keys if row.get(k) is not None)
         progress.update(task, completed=done, total=total, info=shown)
 
     return on_progress
@@ -895,20 +902,24 @@ def _train_progress(progress: Progress, task: Any) -> Callable[[int, int, dict[s
 
 @app.command("train", epilog=_fields_epilog(_train_config_cls()))
 def train_cmd(
-    ds: Annotated[Path, typer.Argument(help="A dataset with actions (and buckets for --train-on "
-                                            "top*).")],
+    ds: Annotated[
+        Path, typer.Argument(help="A dataset with actions (and buckets for --train-on top*).")
+    ],
     out: Annotated[Path, typer.Option("--out", help="Run folder to create (or --resume).")],
     algo: Annotated[str, typer.Option("--algo", help="bc-sac, sac or bc.")] = "bc-sac",
     train_on: Annotated[str, typer.Option("--train-on", help="all, top1, top10 or top50.")] = "all",
     steps: Annotated[int, typer.Option("--steps", min=1, help="Learner updates.")] = 2000,
     seed: Annotated[int, typer.Option("--seed", help="One seed, one run.")] = 0,
     engine: Annotated[str, typer.Option("--engine", help="local (worker processes) or ray.")] = (
-        "local"),
-    workers: Annotated[int, typer.Option("--workers", min=0, help="Rollout workers (0: in the "
-                                                                  "learner's process).")] = 1,
+        "local"
+    ),
+    workers: Annotated[
+        int, typer.Option("--workers", min=0, help="Rollout workers (0: in the learner's process).")
+    ] = 1,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
-    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its "
-                                                          "latest checkpoint.")] = False,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue the run in --out from its latest checkpoint.")
+    ] = False,
     cfg_file: TrainConfigOpt = None,
     overrides: SetOpt = None,
     as_json: JsonOpt = False,
@@ -924,15 +935,21 @@ def train_cmd(
     """
     from bcsac.training.trainer import train
 
-    flags = [f"algo={algo}", f"train_on={train_on}", f"steps={steps}", f"seed={seed}",
-             f"engine={engine}", f"num_workers={workers}", f"device={device}"]
+    flags = [
+        f"algo={algo}",
+        f"train_on={train_on}",
+        f"steps={steps}",
+        f"seed={seed}",
+        f"engine={engine}",
+        f"num_workers={workers}",
+        f"device={device}",
+    ]
     cfg = _config(_train_config_cls(), cfg_file, "train", flags + (overrides or []))
     progress = Progress(*_progress().columns, TextColumn("{task.fields[info]}"), console=console)
     with progress:
         task = progress.add_task(f"train {cfg.algo}", total=cfg.steps, info="")
         try:
-            info = train(ds, cfg, out, resume=resume,
-                         on_progress=_train_progress(progress, task))
+            info = train(ds, cfg, out, resume=resume, on_progress=_train_progress(progress, task))
         except (FileExistsError, FileNotFoundError, ValueError, KeyError) as exc:
             raise _fail(str(exc)) from exc
     _print_json_or(as_json, info, lambda: _print_train_summary(info, out))
@@ -956,10 +973,12 @@ def _print_train_summary(info: dict[str, Any], out: Path) -> None:
 def evaluate_cmd(
     run: Annotated[Path, typer.Argument(help="A run folder made by bcsac train.")],
     on: Annotated[str, typer.Option("--on", help="Test slices, comma-separated.")] = (
-        "top1,top10,top50,all"),
+        "top1,top10,top50,all"
+    ),
     split: Annotated[str, typer.Option("--split", help="test or train.")] = "test",
-    ds: Annotated[Path | None, typer.Option("--ds", help="Evaluate on another dataset (default: "
-                                                         "the run's).")] = None,
+    ds: Annotated[
+        Path | None, typer.Option("--ds", help="Evaluate on another dataset (default: the run's).")
+    ] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     as_json: JsonOpt = False,
 ) -> None:
@@ -975,8 +994,12 @@ def evaluate_cmd(
     slices = tuple(s.strip() for s in on.split(",") if s.strip())
     try:
         dev = check_device(device)
-        result = _run_with_progress("evaluate", lambda on_progress: evaluate(
-            run, on=slices, split=split, ds=ds, device=dev, on_progress=on_progress))
+        result = _run_with_progress(
+            "evaluate",
+            lambda on_progress: evaluate(
+                run, on=slices, split=split, ds=ds, device=dev, on_progress=on_progress
+            ),
+        )
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise _fail(str(exc)) from exc
     _print_json_or(as_json, result, lambda: _print_eval(result, run))
@@ -998,10 +1021,12 @@ def _print_eval(result: dict[str, Any], run: Path) -> None:
 
 @app.command("report")
 def report_cmd(
-    runs: Annotated[list[Path], typer.Argument(help="Evaluated run folders (seeds of one method "
-                                                    "are averaged).")],
+    runs: Annotated[
+        list[Path], typer.Argument(help="Evaluated run folders (seeds of one method are averaged).")
+    ],
     out: Annotated[Path, typer.Option("--out", help="Folder for results.md and the plots.")] = (
-        Path("report")),
+        Path("report")
+    ),
     as_json: JsonOpt = False,
 ) -> None:
     """The paper's table from evaluated runs: methods x training bucket x test slice.

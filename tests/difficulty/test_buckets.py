@@ -52,8 +52,13 @@ def test_long_format_table() -> None:
     rows = list(zip(table["segment_id"].to_pylist(), table["bucket"].to_pylist(), strict=True))
     assert rows == [
         ("a", "all"),
-        ("b", "top10"), ("b", "top50"), ("b", "all"),
-        ("c", "top1"), ("c", "top10"), ("c", "top50"), ("c", "all"),
+        ("b", "top10"),
+        ("b", "top50"),
+        ("b", "all"),
+        ("c", "top1"),
+        ("c", "top10"),
+        ("c", "top50"),
+        ("c", "all"),
     ]
     pct = dict(zip(table["segment_id"].to_pylist(), table["percentile"].to_pylist(), strict=True))
     assert pct == {"a": 20.0, "b": 95.0, "c": 100.0}
@@ -74,15 +79,21 @@ def test_other_percentiles_and_bad_tops() -> None:
 
 def test_percentile_is_share_strictly_below() -> None:
     ref = np.array([0.1, 0.2, 0.2, 0.4])
-    np.testing.assert_allclose(percentile_of(np.array([0.05, 0.2, 0.3, 0.5]), ref),
-                               [0.0, 25.0, 75.0, 100.0])
+    np.testing.assert_allclose(
+        percentile_of(np.array([0.05, 0.2, 0.3, 0.5]), ref), [0.0, 25.0, 75.0, 100.0]
+    )
 
 
 def _labels(ids: list[str], label: list[int]) -> pa.Table:
     n = len(ids)
     return pa.table(
-        {"segment_id": ids, "label": pa.array(label, pa.int8()), "source": ["user"] * n,
-         "collision": pa.nulls(n, pa.bool_()), "near_miss": pa.nulls(n, pa.bool_())},
+        {
+            "segment_id": ids,
+            "label": pa.array(label, pa.int8()),
+            "source": ["user"] * n,
+            "collision": pa.nulls(n, pa.bool_()),
+            "near_miss": pa.nulls(n, pa.bool_()),
+        },
         schema=LABELS_SCHEMA,
     )
 
@@ -105,6 +116,7 @@ def test_summary_counts_and_rates() -> None:
 def test_plot_returns_a_figure() -> None:
     ref = np.random.default_rng(0).random(300)
     label = (ref > 0.8).astype(np.int64)
-    fig = plot_buckets(ref, thresholds(ref), {"train": SplitScores(ref, percentile_of(ref, ref),
-                                                                    label)})
+    fig = plot_buckets(
+        ref, thresholds(ref), {"train": SplitScores(ref, percentile_of(ref, ref), label)}
+    )
     assert isinstance(fig, Figure) and len(fig.axes) == 2

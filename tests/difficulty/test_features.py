@@ -56,9 +56,18 @@ def _scene(agents: list[dict], ego_mps: float = 10.0) -> LoggedScenes:
     route_x = np.r_[ego_mps * t, ego_mps * t[-1] + np.arange(1.0, 46.0)]
     route = np.stack([route_x, np.zeros_like(route_x)], axis=-1)[None].astype(np.float32)
     return LoggedScenes(
-        segment_id=np.array(["s"]), xy_m=xy, heading_rad=heading, vel_mps=vel, valid=valid,
-        agent_type=kind, size_m=size, route_xy_m=route,
-        route_valid=np.ones(route.shape[:2], bool), dt_s=DT, steps=np.arange(K), num_steps=K,
+        segment_id=np.array(["s"]),
+        xy_m=xy,
+        heading_rad=heading,
+        vel_mps=vel,
+        valid=valid,
+        agent_type=kind,
+        size_m=size,
+        route_xy_m=route,
+        route_valid=np.ones(route.shape[:2], bool),
+        dt_s=DT,
+        steps=np.arange(K),
+        num_steps=K,
     )
 
 
@@ -68,12 +77,30 @@ def _features(agents: list[dict], ego_mps: float = 10.0) -> dict[str, float]:
     return dict(zip(FEATURE_NAMES, x[0].tolist(), strict=True))
 
 
-PARKED_AHEAD = {"x0": 30.0, "y0": 0.0, "vx": 0.0, "vy": 0.0, "type": AgentType.VEHICLE,
-                "size": (4, 2)}
-FOLLOWER = {"x0": -10.0, "y0": 0.0, "vx": 12.0, "vy": 0.0, "type": AgentType.VEHICLE,
-            "size": (4, 2)}
-PEDESTRIAN = {"x0": 12.0, "y0": 3.0, "vx": 0.0, "vy": -8.0, "type": AgentType.PEDESTRIAN,
-              "size": (0.6, 0.6)}
+PARKED_AHEAD = {
+    "x0": 30.0,
+    "y0": 0.0,
+    "vx": 0.0,
+    "vy": 0.0,
+    "type": AgentType.VEHICLE,
+    "size": (4, 2),
+}
+FOLLOWER = {
+    "x0": -10.0,
+    "y0": 0.0,
+    "vx": 12.0,
+    "vy": 0.0,
+    "type": AgentType.VEHICLE,
+    "size": (4, 2),
+}
+PEDESTRIAN = {
+    "x0": 12.0,
+    "y0": 3.0,
+    "vx": 0.0,
+    "vy": -8.0,
+    "type": AgentType.PEDESTRIAN,
+    "size": (0.6, 0.6),
+}
 GHOST = {**PARKED_AHEAD, "x0": 5.0, "valid": False}
 
 
@@ -140,8 +167,14 @@ def test_a_pedestrian_crossing_in_front() -> None:
 
 
 def test_waiting_for_crossing_traffic() -> None:
-    crossing = {"x0": 10.0, "y0": 8.0, "vx": 0.0, "vy": -10.0, "type": AgentType.VEHICLE,
-                "size": (4, 2)}
+    crossing = {
+        "x0": 10.0,
+        "y0": 8.0,
+        "vx": 0.0,
+        "vy": -10.0,
+        "type": AgentType.VEHICLE,
+        "size": (4, 2),
+    }
     free = _features([crossing], ego_mps=0.0)
     assert free["ego_stopped_s"] == pytest.approx(1.6) and free["ego_speed_max_mps"] == 0.0
     assert free["ego_stopped_no_lead_s"] == pytest.approx(1.6)  # nothing ahead to wait for
@@ -161,8 +194,9 @@ def test_box_gap_and_ttc_by_hand() -> None:
     gap = aligned_box_gap_m(lon, lat, rel, sizes)[0, 0]
     # ahead: 10 - 4; beside: 5 - 2; diagonal: hypot(1, 2); crosswise overlap: max(3 - 3, 0 - 2)
     np.testing.assert_allclose(gap, [6.0, 3.0, np.hypot(1.0, 2.0), 0.0], atol=1e-6)
-    ttc = time_to_collision_s(np.array([6.0, 6.0, -1.0, np.inf]), np.array([2.0, -1.0, 3.0, 5.0]),
-                              10.0)
+    ttc = time_to_collision_s(
+        np.array([6.0, 6.0, -1.0, np.inf]), np.array([2.0, -1.0, 3.0, 5.0]), 10.0
+    )
     np.testing.assert_allclose(ttc, [3.0, 10.0, 0.0, 10.0])
 
 
@@ -213,7 +247,8 @@ def test_reader_needs_a_dataset(tmp_path: Path, split_files_ds: Path) -> None:
         segment_features(tmp_path, "train")
     copy = tmp_path / "DS"
     shutil.copytree(split_files_ds, copy)
-    (copy / "manifest.json").write_text((copy / "manifest.json").read_text().replace(
-        '"agents"', '"agents_gone"'))
+    (copy / "manifest.json").write_text(
+        (copy / "manifest.json").read_text().replace('"agents"', '"agents_gone"')
+    )
     with pytest.raises(FileNotFoundError, match="agents"):
         segment_features(copy, "train")

@@ -30,8 +30,9 @@ def test_planner_flags_decide_the_label() -> None:
     assert both["segment_id"].to_pylist() == ["a", "b", "c", "d"]
     assert both["label"].to_pylist() == [1, 1, 0, 0]
     assert set(both["source"].to_pylist()) == {"planner:idm"}
-    only = labels_table(IDS, COLLISION, NEAR_MISS, DifficultyConfig(label_on_near_miss=False,
-                                                                   planner="const-vel"))
+    only = labels_table(
+        IDS, COLLISION, NEAR_MISS, DifficultyConfig(label_on_near_miss=False, planner="const-vel")
+    )
     assert only["label"].to_pylist() == [0, 1, 0, 0]
     assert set(only["source"].to_pylist()) == {"planner:const-vel"}
     with pytest.raises(ValueError, match="both be False"):
@@ -41,8 +42,10 @@ def test_planner_flags_decide_the_label() -> None:
 
 
 def test_import_parquet_and_csv(tmp_path: Path) -> None:
-    pq.write_table(pa.table({"segment_id": ["z", "a"], "label": [True, False], "x": [1, 2]}),
-                   tmp_path / "l.parquet")
+    pq.write_table(
+        pa.table({"segment_id": ["z", "a"], "label": [True, False], "x": [1, 2]}),
+        tmp_path / "l.parquet",
+    )
     user = import_labels(tmp_path / "l.parquet")
     assert user.schema.equals(LABELS_SCHEMA)
     assert user["segment_id"].to_pylist() == ["a", "z"] and user["label"].to_pylist() == [0, 1]

@@ -73,7 +73,8 @@ def test_model_learns_and_stays_calibrated(trained: tuple) -> None:
     assert roc_auc(y, p) > 0.8
     # class weighting inflates the odds by pos_weight; the logit offset takes it back out
     assert model.metrics["pos_weight"] > 3 and model.logit_offset == pytest.approx(
-        np.log(model.metrics["pos_weight"]))
+        np.log(model.metrics["pos_weight"])
+    )
     assert expected_calibration_error(y, p) < 0.03
     assert abs(float(p.mean()) - float(y.mean())) < 0.04
     m = model.metrics

@@ -27,7 +27,12 @@ from bcsac.synth import SynthConfig
 from tests.difficulty.corpus import write_corpus_parallel
 
 HAZARD_SYNTH = SynthConfig(
-    seed=1, num_logs=64, minutes=1.0, hazard_rate_per_min=8.0, num_vehicles=8, num_days=8,
+    seed=1,
+    num_logs=64,
+    minutes=1.0,
+    hazard_rate_per_min=8.0,
+    num_vehicles=8,
+    num_days=8,
     internal_rate_hz=15.0,
 )
 """64 one-minute logs, one per vehicle-day, with 8 designed hazards per minute (the internal
@@ -53,9 +58,12 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_stages_add_their_tables_and_the_dataset_validates(run: dict[str, Any]) -> None:
     ds = run["ds"]
     manifest = json.loads((ds / "manifest.json").read_text())
-    for table, stage in (("difficulty_labels", "difficulty_label"), ("difficulty",
-                         "difficulty_score"), ("buckets", "bucket"),
-                         ("difficulty_features", "difficulty_features")):
+    for table, stage in (
+        ("difficulty_labels", "difficulty_label"),
+        ("difficulty", "difficulty_score"),
+        ("buckets", "bucket"),
+        ("difficulty_features", "difficulty_features"),
+    ):
         assert manifest["tables"][table]["stage"] == stage
         assert set(manifest["stages"][stage]) >= {"config", "config_hash", "inputs"}
     assert manifest["stages"]["difficulty_train"]["model"]["path"] == "models/difficulty.pt"

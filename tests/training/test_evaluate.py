@@ -41,8 +41,9 @@ from bcsac.training.evaluate import (
     read_eval,
 )
 
-TINY_NET = NetworkConfig(hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2,
-                                                                   num_heads=1))
+TINY_NET = NetworkConfig(
+    hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2, num_heads=1)
+)
 TRAIN_SCORES = (1.0, 2.0, 3.0, 4.0)
 """Difficulty scores of the 4 train segments (sorted ids): the bucket reference."""
 TEST_SCORES = (3.5, 0.5)
@@ -57,8 +58,9 @@ def one_thread() -> Iterator[None]:
         yield
 
 
-def make_run(run: Path, ds: Path, algo: str = "bc-sac", seed: int = 0,
-             train_on: str = "all") -> Path:
+def make_run(
+    run: Path, ds: Path, algo: str = "bc-sac", seed: int = 0, train_on: str = "all"
+) -> Path:
     """A run folder with an untrained network seeded with ``seed`` as its step-0 checkpoint."""
     cfg = TrainConfig(algo=algo, seed=seed, train_on=train_on, network=TINY_NET)
     write_run(run, {"dataset": str(ds), "config": to_dict(cfg), "status": "done", "step": 0})
@@ -72,8 +74,13 @@ def add_buckets(ds: Path) -> Path:
     per_split = {}
     for split, scores in (("train", TRAIN_SCORES), ("test", TEST_SCORES)):
         ids = split_segment_ids(ds, split)
-        per_split[split] = pa.table({"segment_id": ids, "score": pa.array(scores, pa.float32()),
-                                     "model": ["fixed"] * len(ids)})
+        per_split[split] = pa.table(
+            {
+                "segment_id": ids,
+                "score": pa.array(scores, pa.float32()),
+                "model": ["fixed"] * len(ids),
+            }
+        )
     publish_table(ds, "difficulty", DIFFICULTY_SCHEMA, per_split, STAGE_SCORE, {})
     bucket(ds)
     return ds
@@ -261,8 +268,9 @@ def test_evaluate_observes_as_the_run_was_trained(bucketed_ds: Path, tmp_path: P
     obs = ObservationConfig(num_route_points=8, history_steps=1, num_agents=4)
     cfg = TrainConfig(algo="bc", network=TINY_NET, observation=obs)
     run = tmp_path / "run"
-    write_run(run, {"dataset": str(bucketed_ds), "config": to_dict(cfg), "status": "done",
-                    "step": 0})
+    write_run(
+        run, {"dataset": str(bucketed_ds), "config": to_dict(cfg), "status": "done", "step": 0}
+    )
     save_checkpoint(run, 0, {"policy": policy_network(cfg).state_dict()})
     result = evaluate(run, on=("all",), batch_size=2)
     assert result["slices"]["all"]["segments"] == 2

@@ -11,8 +11,9 @@ from bcsac.training.learner import Learner
 from bcsac.training.transitions import Transitions
 from tests.training.test_encoder import OBS_CFG, random_obs
 
-TINY = NetworkConfig(hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2,
-                                                                num_heads=1))
+TINY = NetworkConfig(
+    hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2, num_heads=1)
+)
 
 
 def batch(n: int, seed: int) -> Transitions:
@@ -59,10 +60,14 @@ def test_updates_change_what_they_should() -> None:
     alpha0 = float(lr.log_alpha.detach())
     out = lr.rl_update(batch(8, 0))
     assert {"critic_loss", "actor_loss", "alpha", "alpha_loss", "entropy"} <= set(out)
-    assert all(not torch.equal(a, b) for a, b in zip(critic0, lr.critic.parameters(),
-                                                     strict=True) if a.numel() > 1)
-    moved = [(b - a).abs().max() for a, b in zip(target0, lr.target_critic.parameters(),
-                                                  strict=True)]
+    assert all(
+        not torch.equal(a, b)
+        for a, b in zip(critic0, lr.critic.parameters(), strict=True)
+        if a.numel() > 1
+    )
+    moved = [
+        (b - a).abs().max() for a, b in zip(target0, lr.target_critic.parameters(), strict=True)
+    ]
     assert max(moved) > 0  # Polyak step
     assert float(lr.log_alpha.detach()) != alpha0
     critic1 = [p.clone() for p in lr.critic.parameters()]

@@ -24,12 +24,23 @@ from bcsac.training.demos import DemoWorker, demo_transitions
 from bcsac.training.metrics import read_metrics
 from bcsac.training.trainer import _fill_demos, train, training_segments
 
-TINY_NET = NetworkConfig(hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2,
-                                                                    num_heads=1))
+TINY_NET = NetworkConfig(
+    hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2, num_heads=1)
+)
 SMOKE = TrainConfig(
-    steps=36, batch_size=16, bc_batch_size=32, min_replay=48, replay_capacity=4000,
-    demo_capacity=4000, num_workers=0, envs_per_worker=4, rollout_steps=3, log_every=9,
-    checkpoint_every=18, device="cpu", network=TINY_NET,
+    steps=36,
+    batch_size=16,
+    bc_batch_size=32,
+    min_replay=48,
+    replay_capacity=4000,
+    demo_capacity=4000,
+    num_workers=0,
+    envs_per_worker=4,
+    rollout_steps=3,
+    log_every=9,
+    checkpoint_every=18,
+    device="cpu",
+    network=TINY_NET,
 )
 """About a second per run on the small simulator dataset."""
 
@@ -58,8 +69,15 @@ def test_smoke_run_is_deterministic(sim_ds: Path, tmp_path: Path, algo: str) -> 
 
 
 def test_schedule_and_sample_to_insert_ratio_are_counted(sim_ds: Path, tmp_path: Path) -> None:
-    cfg = replace(SMOKE, steps=270, log_every=270, checkpoint_every=270, batch_size=8,
-                  min_replay=32, rollout_steps=4)
+    cfg = replace(
+        SMOKE,
+        steps=270,
+        log_every=270,
+        checkpoint_every=270,
+        batch_size=8,
+        min_replay=32,
+        rollout_steps=4,
+    )
     info = train(sim_ds, cfg, tmp_path / "run")
     counts, final = info["counts"], info["final"]
     assert counts["rl"] == 240 and counts["il"] == 30  # one IL update after every 8 RL updates
@@ -108,14 +126,40 @@ def test_top_buckets_need_buckets(sim_ds: Path, tmp_path: Path) -> None:
 def test_killed_run_resumes_to_the_same_step_count(sim_ds: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     steps = 600
-    args = ["train", str(sim_ds), "--out", str(run), "--algo", "bc-sac", "--steps", str(steps),
-            "--workers", "0", "--device", "cpu", "--set", "checkpoint_every=40",
-            "--set", "log_every=20", "--set", "min_replay=48", "--set", "batch_size=16",
-            "--set", "envs_per_worker=4", "--set", "rollout_steps=3",
-            "--set", f"network={json.dumps(_net_dict())}"]
-    proc = subprocess.Popen([sys.executable, "-c", "from bcsac.cli import app; app()", *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            env={**os.environ, "PYTHONHASHSEED": "0"})
+    args = [
+        "train",
+        str(sim_ds),
+        "--out",
+        str(run),
+        "--algo",
+        "bc-sac",
+        "--steps",
+        str(steps),
+        "--workers",
+        "0",
+        "--device",
+        "cpu",
+        "--set",
+        "checkpoint_every=40",
+        "--set",
+        "log_every=20",
+        "--set",
+        "min_replay=48",
+        "--set",
+        "batch_size=16",
+        "--set",
+        "envs_per_worker=4",
+        "--set",
+        "rollout_steps=3",
+        "--set",
+        f"network={json.dumps(_net_dict())}",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from bcsac.cli import app; app()", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "PYTHONHASHSEED": "0"},
+    )
     deadline = time.monotonic() + 120
     while latest_checkpoint(run) is None and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)

@@ -53,9 +53,7 @@ def thresholds(
         raise ValueError("no reference scores to take percentiles of")
     if not np.isfinite(ref).all():
         raise ValueError("reference scores contain NaN or inf")
-    return {
-        t: float(np.percentile(ref, 100.0 - t, method=PERCENTILE_METHOD)) for t in _tops(tops)
-    }
+    return {t: float(np.percentile(ref, 100.0 - t, method=PERCENTILE_METHOD)) for t in _tops(tops)}
 
 
 def percentile_of(scores: np.ndarray, reference_scores: np.ndarray) -> np.ndarray:
@@ -137,16 +135,20 @@ def bucket_summary(
             here = bucket_of == name
             got = label[here & (label >= 0)]
             rate = _rate(got)
-            rows.append({
-                "split": split,
-                "bucket": name,
-                "segments": int(here.sum()),
-                "labelled": int(len(got)),
-                "positives": int(got.sum()),
-                "label_rate": rate,
-                "rate_vs_all": round(rate / all_rate, 4) if rate is not None and all_rate else None,
-                "min_score": round(float(score[here].min()), 6) if here.any() else None,
-            })
+            rows.append(
+                {
+                    "split": split,
+                    "bucket": name,
+                    "segments": int(here.sum()),
+                    "labelled": int(len(got)),
+                    "positives": int(got.sum()),
+                    "label_rate": rate,
+                    "rate_vs_all": round(rate / all_rate, 4)
+                    if rate is not None and all_rate
+                    else None,
+                    "min_score": round(float(score[here].min()), 6) if here.any() else None,
+                }
+            )
     return rows
 
 
@@ -181,8 +183,15 @@ def plot_buckets(
     ax_h.hist(ref, bins=50, range=(0.0, 1.0), color="0.6", log=True, label="reference")
     for top, thr in thresholds_by_top.items():
         ax_h.axvline(thr, color="C3", lw=1)
-        ax_h.text(thr, ax_h.get_ylim()[1], f" {bucket_name(top)}", rotation=90, va="top",
-                  fontsize=8, color="C3")
+        ax_h.text(
+            thr,
+            ax_h.get_ylim()[1],
+            f" {bucket_name(top)}",
+            rotation=90,
+            va="top",
+            fontsize=8,
+            color="C3",
+        )
     ax_h.set(xlabel="difficulty score", ylabel="segments", title="scores and thresholds")
     width = 0.8 / max(len(splits), 1)
     for k, (name, data) in enumerate(splits.items()):
@@ -196,8 +205,11 @@ def plot_buckets(
         if ok.any():
             ax_r.axhline(float(np.asarray(data.label)[ok].mean()), color=f"C{k}", ls="--", lw=1)
     ax_r.set_xticks(np.arange(10), [f"{10 * d}-{10 * d + 10}" for d in range(10)], fontsize=7)
-    ax_r.set(xlabel="score percentile in the reference set (%)", ylabel="label rate",
-             title="label rate per decile (dashed: overall)")
+    ax_r.set(
+        xlabel="score percentile in the reference set (%)",
+        ylabel="label rate",
+        title="label rate per decile (dashed: overall)",
+    )
     ax_r.legend()
     return fig
 

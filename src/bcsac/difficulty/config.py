@@ -125,8 +125,9 @@ def dict_hash(data: Any) -> str:
 def feature_config(data: dict[str, Any]) -> DifficultyConfig:
     """A config whose feature fields come from ``data`` (e.g. a saved model's config)."""
     names = {f.name for f in fields(DifficultyConfig)}
-    return DifficultyConfig(**{k: v for k, v in data.items() if k in STAGE_FIELDS["features"]
-                               and k in names})
+    return DifficultyConfig(
+        **{k: v for k, v in data.items() if k in STAGE_FIELDS["features"] and k in names}
+    )
 
 
 __all__ = ["PLANNERS", "STAGE_FIELDS", "DifficultyConfig", "dict_hash", "feature_config"]

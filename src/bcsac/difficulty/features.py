@@ -151,13 +151,26 @@ class LoggedScenes:
         keep = self.steps % stride == 0
         if keep.all():
             return self
-        return dataclasses.replace(self, steps=self.steps[keep], **{
-            n: getattr(self, n)[:, :, keep] for n in ("xy_m", "heading_rad", "vel_mps", "valid")
-        })
+        return dataclasses.replace(
+            self,
+            steps=self.steps[keep],
+            **{
+                n: getattr(self, n)[:, :, keep] for n in ("xy_m", "heading_rad", "vel_mps", "valid")
+            },
+        )
 
 
-PER_SEGMENT = ("segment_id", "xy_m", "heading_rad", "vel_mps", "valid", "agent_type", "size_m",
-               "route_xy_m", "route_valid")
+PER_SEGMENT = (
+    "segment_id",
+    "xy_m",
+    "heading_rad",
+    "vel_mps",
+    "valid",
+    "agent_type",
+    "size_m",
+    "route_xy_m",
+    "route_valid",
+)
 
 
 # ----------------------------------------------------------------------------- math
@@ -496,8 +509,9 @@ def path_features(
         "agents_on_extension": agents(c.conflict & (c.first >= n_k)),
         "pet_min_s": _min_all(np.where(on_path, lag_s, cap_s), cap_s),
         "pet_crossing_min_s": _min_all(np.where(on_path & c.crossing, lag_s, cap_s), cap_s),
-        "ego_stopped_no_lead_s": ((stopped & ~np.isfinite(lead_m)).sum(axis=1)
-                                  * scenes.sample_dt_s).astype(np.float32),
+        "ego_stopped_no_lead_s": (
+            (stopped & ~np.isfinite(lead_m)).sum(axis=1) * scenes.sample_dt_s
+        ).astype(np.float32),
     }
 
 
@@ -602,9 +616,18 @@ def scenes_from_tables(
     size[row, slot, 1] = agents["width_m"].to_numpy()
     route_xy, route_valid = _routes(routes, segment_id, origin)
     return LoggedScenes(
-        segment_id=segment_id, xy_m=xy, heading_rad=heading, vel_mps=vel, valid=valid,
-        agent_type=agent_type, size_m=size, route_xy_m=route_xy, route_valid=route_valid,
-        dt_s=dt_s, steps=steps, num_steps=num_steps,
+        segment_id=segment_id,
+        xy_m=xy,
+        heading_rad=heading,
+        vel_mps=vel,
+        valid=valid,
+        agent_type=agent_type,
+        size_m=size,
+        route_xy_m=route_xy,
+        route_valid=route_valid,
+        dt_s=dt_s,
+        steps=steps,
+        num_steps=num_steps,
     )
 
 

@@ -85,6 +85,7 @@ def label_segments(
             if on_progress is not None:
                 on_progress(len(ids), total)
     log.info("labelled %d %s segments with %s", len(ids), split, cfg.planner)
+
     def joined(parts: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(parts) if parts else np.zeros(0, bool)
 

@@ -151,9 +151,9 @@ class _Data:
 def _loss(net: nn.Module, data: _Data, weight: torch.Tensor) -> float:
     with torch.no_grad():
         logits = net(data.x)[:, 0]
-        return float(nn.functional.binary_cross_entropy_with_logits(
-            logits, data.y, pos_weight=weight
-        ))
+        return float(
+            nn.functional.binary_cross_entropy_with_logits(logits, data.y, pos_weight=weight)
+        )
 
 
 def _fit(
@@ -297,11 +297,14 @@ def load_model(path: Path | str) -> DifficultyModel:
     if not isinstance(bundle, dict) or bundle.get("format") != MODEL_FORMAT:
         raise ValueError(f"{path} is not a bcsac difficulty model")
     if int(bundle.get("version", 0)) > MODEL_VERSION:
-        raise ValueError(f"{path} has model version {bundle['version']}; this bcsac reads "
-                         f"{MODEL_VERSION}")
+        raise ValueError(
+            f"{path} has model version {bundle['version']}; this bcsac reads {MODEL_VERSION}"
+        )
     if bundle.get("transform") != TRANSFORM:
-        raise ValueError(f"{path} uses feature transform {bundle.get('transform')!r}, not "
-                         f"{TRANSFORM!r}; retrain it")
+        raise ValueError(
+            f"{path} uses feature transform {bundle.get('transform')!r}, not "
+            f"{TRANSFORM!r}; retrain it"
+        )
     names = tuple(bundle["feature_names"])
     net = build_mlp(len(names), tuple(bundle["hidden_sizes"]))
     net.load_state_dict(bundle["state_dict"])

@@ -100,8 +100,9 @@ def _stage_entry(config: dict[str, Any], inputs: dict[str, Any], **extra: Any) -
     return {"config": config, "config_hash": dict_hash(config), "inputs": inputs, **extra}
 
 
-def _up_to_date(ds: Path, manifest: dict[str, Any], stage: str, entry: dict[str, Any],
-                table: str | None) -> bool:
+def _up_to_date(
+    ds: Path, manifest: dict[str, Any], stage: str, entry: dict[str, Any], table: str | None
+) -> bool:
     """The manifest's stage entry equals ``entry`` and the stage's table files are present."""
     if manifest.get("stages", {}).get(stage) != json.loads(json.dumps(entry)):
         return False
@@ -149,8 +150,9 @@ def publish_table(
         rows = rows.cast(schema).replace_schema_metadata(schema.metadata)
         for rec in write_parts(rows, part_dir(staging, table, split), "part-00000", max_rows):
             rel = Path(rec["path"]).relative_to(staging).as_posix()
-            files.append({"path": rel, "split": split, **{k: rec[k] for k in ("rows", "bytes",
-                                                                              "sha256")}})
+            files.append(
+                {"path": rel, "split": split, **{k: rec[k] for k in ("rows", "bytes", "sha256")}}
+            )
     out = json.loads(json.dumps(manifest))
     out["tables"][table] = {
         "stage": stage,
@@ -168,8 +170,9 @@ def publish_table(
     return out
 
 
-def _update_manifest(ds: Path, stage: str, entry: dict[str, Any],
-                     quality: dict[str, Any]) -> dict[str, Any]:
+def _update_manifest(
+    ds: Path, stage: str, entry: dict[str, Any], quality: dict[str, Any]
+) -> dict[str, Any]:
     out = read_manifest(ds)
     out.setdefault("stages", {})[stage] = entry
     out.setdefault("quality", {}).update(quality)
@@ -191,8 +194,12 @@ def _user_labels_by_split(ds: Path, splits: list[str], path: Path) -> dict[str, 
         out[split] = rows
         matched += rows.num_rows
     if matched < user.num_rows:
-        log.warning("%d of %d imported labels name segments that %s does not have; ignored",
-                    user.num_rows - matched, user.num_rows, ds)
+        log.warning(
+            "%d of %d imported labels name segments that %s does not have; ignored",
+            user.num_rows - matched,
+            user.num_rows,
+            ds,
+        )
     if matched == 0:
         raise ValueError(f"none of the {user.num_rows} segment ids in {path} is in {ds}")
     return out
@@ -232,8 +239,10 @@ def label(
     _require(manifest, ds, "agents", "bcsac ingest")
     inputs = inputs_record(manifest, SIM_TABLES)
     if import_path is not None:
-        inputs["user_labels"] = {"name": Path(import_path).name,
-                                 "sha256": sha256_file(Path(import_path))}
+        inputs["user_labels"] = {
+            "name": Path(import_path).name,
+            "sha256": sha256_file(Path(import_path)),
+        }
     entry = _stage_entry(cfg.stage_config("label"), inputs)
     if _up_to_date(ds, manifest, STAGE_LABEL, entry, LABELS_TABLE):
         log.info("%s difficulty labels are up to date; nothing to do", ds)
@@ -250,8 +259,9 @@ def label(
         if split in user:
             per_split[split] = merge_labels(per_split[split], user[split])
     summary = _label_summary(per_split)
-    publish_table(ds, LABELS_TABLE, LABELS_SCHEMA, per_split, STAGE_LABEL, entry,
-                  {LABELS_TABLE: summary})
+    publish_table(
+        ds, LABELS_TABLE, LABELS_SCHEMA, per_split, STAGE_LABEL, entry, {LABELS_TABLE: summary}
+    )
     return {"up_to_date": False, "splits": summary}
 
 
@@ -259,8 +269,11 @@ def label(
 
 
 def _features_entry(manifest: dict[str, Any], cfg: DifficultyConfig) -> dict[str, Any]:
-    config = {**cfg.stage_config("features"), "feature_names": list(FEATURE_NAMES),
-              "schema_version": schema_version(FEATURES_SCHEMA)}
+    config = {
+        **cfg.stage_config("features"),
+        "feature_names": list(FEATURE_NAMES),
+        "schema_version": schema_version(FEATURES_SCHEMA),
+    }
     return _stage_entry(config, inputs_record(manifest, FEATURE_TABLES))
 
 
@@ -288,11 +301,15 @@ def features(
         progress = _offset_progress(on_progress, done, sum(shards.values()))
         ids, keys, x = segment_features(ds, split, cfg, progress, workers)
         done += shards[split]
-        values = pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1), pa.float32()),
-                                                   len(FEATURE_NAMES))
+        values = pa.FixedSizeListArray.from_arrays(
+            pa.array(x.reshape(-1), pa.float32()), len(FEATURE_NAMES)
+        )
         per_split[split] = pa.Table.from_arrays(
-            [pa.array(ids, pa.string()), pa.array(keys, pa.string()),
-             values.cast(pa.list_(pa.float32()))],
+            [
+                pa.array(ids, pa.string()),
+                pa.array(keys, pa.string()),
+                values.cast(pa.list_(pa.float32())),
+            ],
             schema=FEATURES_SCHEMA,
         )
     publish_table(ds, FEATURES_TABLE, FEATURES_SCHEMA, per_split, STAGE_FEATURES, entry)
@@ -300,7 +317,10 @@ def features(
 
 
 def cached_features(
-    ds: Path, split: str, cfg: DifficultyConfig, workers: int = 1,
+    ds: Path,
+    split: str,
+    cfg: DifficultyConfig,
+    workers: int = 1,
     on_progress: ProgressFn | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(segment ids (N,) sorted, vehicle-day keys (N,), X (N, F) float32) of a split, from the
@@ -346,8 +366,11 @@ def train(
             f"{ds} has no difficulty labels; run bcsac difficulty label {ds} first"
         )
     inputs = inputs_record(manifest, FEATURE_TABLES + (LABELS_TABLE,))
-    config = {**cfg.stage_config("train"), "model_format": model_format(),
-              "feature_names": list(FEATURE_NAMES)}
+    config = {
+        **cfg.stage_config("train"),
+        "model_format": model_format(),
+        "feature_names": list(FEATURE_NAMES),
+    }
     entry = _stage_entry(config, inputs)
     model_file = ds / MODEL_PATH
     stored = manifest.get("stages", {}).get(STAGE_TRAIN, {})
@@ -384,8 +407,18 @@ def _quality(record: dict[str, Any], model_id: str) -> dict[str, Any]:
         "pr_auc": val["pr_auc"],
         "ece": val["ece"],
         "base_rate": val["base_rate"],
-        **{k: record[k] for k in ("n_train", "n_val", "val_vehicle_days", "epochs", "best_epoch",
-                                  "val_loss", "pos_weight")},
+        **{
+            k: record[k]
+            for k in (
+                "n_train",
+                "n_val",
+                "val_vehicle_days",
+                "epochs",
+                "best_epoch",
+                "val_loss",
+                "pos_weight",
+            )
+        },
         "train": record["train"],
         "val": val,
     }
@@ -416,19 +449,28 @@ def score(
     entry = _stage_entry(config, inputs_record(manifest, FEATURE_TABLES))
     if _up_to_date(ds, manifest, STAGE_SCORE, entry, SCORES_TABLE):
         log.info("%s difficulty scores are up to date; nothing to do", ds)
-        return {"up_to_date": True, "model_id": model.model_id,
-                "rows": manifest["tables"][SCORES_TABLE]["rows"]}
+        return {
+            "up_to_date": True,
+            "model_id": model.model_id,
+            "rows": manifest["tables"][SCORES_TABLE]["rows"],
+        }
     per_split = {}
     for split in _splits(manifest):
         ids, _, x = cached_features(ds, split, feature_cfg, workers, on_progress)
         per_split[split] = pa.Table.from_arrays(
-            [pa.array(ids, pa.string()), pa.array(score_segments(model, x), pa.float32()),
-             pa.array(np.full(len(ids), model.model_id, dtype=object), pa.string())],
+            [
+                pa.array(ids, pa.string()),
+                pa.array(score_segments(model, x), pa.float32()),
+                pa.array(np.full(len(ids), model.model_id, dtype=object), pa.string()),
+            ],
             schema=DIFFICULTY_SCHEMA,
         )
     publish_table(ds, SCORES_TABLE, DIFFICULTY_SCHEMA, per_split, STAGE_SCORE, entry)
-    return {"up_to_date": False, "model_id": model.model_id,
-            "rows": {s: t.num_rows for s, t in per_split.items()}}
+    return {
+        "up_to_date": False,
+        "model_id": model.model_id,
+        "rows": {s: t.num_rows for s, t in per_split.items()},
+    }
 
 
 def _offset_progress(on_progress: ProgressFn | None, base: int, total: int) -> ProgressFn | None:
@@ -461,13 +503,18 @@ def _reference(
     table = pa.concat_tables(ref_scores.values())
     if table.num_rows == 0:
         raise ValueError(f"reference {ref_ds} has no scored segments")
-    models = set(table["model"].to_pylist()) | {m for t in scores.values()
-                                                for m in t["model"].to_pylist()}
+    models = set(table["model"].to_pylist()) | {
+        m for t in scores.values() for m in t["model"].to_pylist()
+    }
     if len(models) > 1:
-        raise ValueError(f"{ds} and the reference {ref_ds} were scored by different models "
-                         f"({', '.join(sorted(models))}); score both with one model")
-    record = {"reference": str(ref_ds.resolve()),
-              "reference_inputs": inputs_record(ref_manifest, (SCORES_TABLE,))["sha256"]}
+        raise ValueError(
+            f"{ds} and the reference {ref_ds} were scored by different models "
+            f"({', '.join(sorted(models))}); score both with one model"
+        )
+    record = {
+        "reference": str(ref_ds.resolve()),
+        "reference_inputs": inputs_record(ref_manifest, (SCORES_TABLE,))["sha256"],
+    }
     return table["score"].to_numpy(), record
 
 
@@ -491,22 +538,36 @@ def bucket(
         log.info("%s buckets are up to date; nothing to do", ds)
         return list(manifest["quality"]["buckets"]["summary"])
     per_split = {
-        s: bucket_table(t["segment_id"].to_numpy(zero_copy_only=False), t["score"].to_numpy(),
-                        ref, tops)
+        s: bucket_table(
+            t["segment_id"].to_numpy(zero_copy_only=False), t["score"].to_numpy(), ref, tops
+        )
         for s, t in scores.items()
     }
-    labels = ({s: read_table(ds, LABELS_TABLE, s) for s in splits}
-              if LABELS_TABLE in manifest["tables"] else {})
+    labels = (
+        {s: read_table(ds, LABELS_TABLE, s) for s in splits}
+        if LABELS_TABLE in manifest["tables"]
+        else {}
+    )
     summary = bucket_summary(per_split, labels, splits, [bucket_name(t) for t in thr] + [ALL])
     _save_plot(ds, ref, thr, scores, labels)
-    quality = {"buckets": {**record, "thresholds": {f"{t:g}": v for t, v in thr.items()},
-                           "summary": summary}}
+    quality = {
+        "buckets": {
+            **record,
+            "thresholds": {f"{t:g}": v for t, v in thr.items()},
+            "summary": summary,
+        }
+    }
     publish_table(ds, BUCKETS_TABLE, BUCKETS_SCHEMA, per_split, STAGE_BUCKET, entry, quality)
     return summary
 
 
-def _save_plot(ds: Path, ref: np.ndarray, thr: dict[float, float],
-               scores: dict[str, pa.Table], labels: dict[str, pa.Table]) -> None:
+def _save_plot(
+    ds: Path,
+    ref: np.ndarray,
+    thr: dict[float, float],
+    scores: dict[str, pa.Table],
+    labels: dict[str, pa.Table],
+) -> None:
     per_split = {}
     for split, t in scores.items():
         ids = t["segment_id"].to_numpy(zero_copy_only=False)

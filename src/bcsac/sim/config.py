@@ -47,7 +47,8 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """The reward of SPEC section 6. Loadable from the ``[reward]`` table of a TOML file."""
+    """The reward of the paper (docs/metrics.md). Loadable from the ``[reward]`` table of a TOML
+    file."""
 
     collision_offset_m: float = 1.0
     """d_c_offset: R_collision = min(d_collision - offset, 0)."""

@@ -1,4 +1,4 @@
-"""Safety and progress metrics of SPEC section 6, per step and per episode, in torch.
+"""Safety and progress metrics of the paper (docs/metrics.md), per step and per episode, in torch.
 
 A step is judged from the ego box, the other agents' boxes at that step and the road edges; an
 episode from its stacked steps, the ego's speed, its red-light crossings and its route progress.
@@ -183,7 +183,7 @@ class EpisodeMetrics:
     near_miss: torch.Tensor
     """bool: a near miss (or collision) at some step."""
     failure: torch.Tensor
-    """bool: ``collision | offroad`` (SPEC: the failure rate is the share of these)."""
+    """bool: ``collision | offroad`` (the paper: the failure rate is the share of these)."""
     first_failure_step: torch.Tensor
     """int64: first step with a collision or off-road, -1 if none."""
     progress_ratio: torch.Tensor

@@ -1,4 +1,4 @@
-"""The reward of SPEC section 6 from a step's metrics, in torch.
+"""The reward of the paper (docs/metrics.md) from a step's metrics, in torch.
 
     R_collision = min(d_collision - d_c_offset, 0)               d_collision = min_distance_m
     R_off-road  = clip(-d_o_offset - d_to_edge, offroad_min, 0)   d_to_edge = edge_distance_m

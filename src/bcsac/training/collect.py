@@ -1,6 +1,6 @@
 """Rollout workers: the current actor drives ``num_envs`` training segments in the closed-loop
-simulator and the steps come back as :class:`Transitions` (the actors of SPEC section 7's
-IMPALA-style architecture).
+simulator and the steps come back as :class:`Transitions` (the actors of the paper's
+IMPALA-style architecture, docs/training.md).
 
 A :class:`RolloutWorker` reads its split's arrays once and builds a *pool* scene of up to
 ``pool_segments`` segments (all of ``segment_ids`` when they fit); every episode takes
@@ -50,7 +50,7 @@ class EpisodeStats:
 
     episodes: int = 0
     failures: int = 0
-    """Episodes with a collision or off-road step (SPEC section 6)."""
+    """Episodes with a collision or off-road step (docs/metrics.md)."""
     collisions: int = 0
     offroads: int = 0
     progress_ratio_sum: float = 0.0

@@ -82,8 +82,8 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run of ``bcsac train`` (SPEC section 7). Loadable from the ``[train]`` table
-    of a TOML file; every field can be set with ``--set name=value``."""
+    """One training run of ``bcsac train`` (Lu et al. 2022; docs/training.md). Loadable from the
+    ``[train]`` table of a TOML file; every field can be set with ``--set name=value``."""
 
     algo: str = "bc-sac"
     """bc-sac (SAC plus the imitation step), sac (no imitation step) or bc (behaviour cloning over

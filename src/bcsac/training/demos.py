@@ -3,7 +3,7 @@
 The expert's inferred actions (``scene.expert_actions``) are replayed through the closed-loop
 :class:`~bcsac.sim.env.Simulator` from the fitted start state, so observations, rewards and
 actions are exactly what a rollout of the expert policy sees (the same format as the rollout
-workers' transitions; SPEC section 7: "log states, inferred actions, rewards").
+workers' transitions; the paper (docs/training.md): "log states, inferred actions, rewards").
 
 **Perturbed demonstrations** (DART, Laskey et al. 2017; ChauffeurNet, Bansal et al. 2018): the
 expert replay alone never leaves the log, so behaviour cloning never sees how to come back to

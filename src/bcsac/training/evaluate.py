@@ -1,5 +1,5 @@
-"""``bcsac evaluate``: a trained run's policy over the difficulty slices of a split (SPEC sections 6
-and 8), written to ``RUN/eval.json``.
+"""``bcsac evaluate``: a trained run's policy over the difficulty slices of a split (the metrics of
+docs/metrics.md, the slices of the paper's Table 1), written to ``RUN/eval.json``.
 
 Every segment of the union of the requested slices is simulated once, in batches, under the run's
 policy (its deterministic mean action, or the BC arg-max) and judged as logged; each slice is then
@@ -196,8 +196,10 @@ def slice_members(ds: Path | str, split: str, slices: Sequence[str]) -> dict[str
     known = _bucket_names(ds) if buckets else set()
     unknown = [b for b in buckets if b not in known]
     if unknown:
-        raise ValueError(f"{ds} has no bucket {', '.join(map(repr, unknown))} "
-                         f"(buckets: {', '.join(sorted(known)) or 'none'})")
+        raise ValueError(
+            f"{ds} has no bucket {', '.join(map(repr, unknown))} "
+            f"(buckets: {', '.join(sorted(known)) or 'none'})"
+        )
     everything = split_segment_ids(ds, split)
     out = {}
     for name in names:
@@ -279,8 +281,14 @@ class _Episodes:
 
 
 def _simulate(
-    ds: Path, split: str, union: list[str], policy: Policy, device: str, batch_size: int,
-    on_progress: ProgressFn | None, obs_cfg: ObservationConfig,
+    ds: Path,
+    split: str,
+    union: list[str],
+    policy: Policy,
+    device: str,
+    batch_size: int,
+    on_progress: ProgressFn | None,
+    obs_cfg: ObservationConfig,
 ) -> _Episodes:
     """Every segment of ``union`` once, in batches of ``batch_size``, observed with
     ``obs_cfg``."""
@@ -326,18 +334,31 @@ def evaluate(
         raise FileNotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
     with cpu_threads(device):
         policy = load_policy(run, device, checkpoint=checkpoint)
-        episodes = _simulate(ds, split, union, policy, device, batch_size, on_progress,
-                             cfg.observation)
-    slices = summarize_slices(union, members, episodes.per_segment(episodes.policy),
-                              episodes.per_segment(episodes.logged))
+        episodes = _simulate(
+            ds, split, union, policy, device, batch_size, on_progress, cfg.observation
+        )
+    slices = summarize_slices(
+        union, members, episodes.per_segment(episodes.policy), episodes.per_segment(episodes.logged)
+    )
     result = {
-        "format": EVAL_FORMAT, "version": EVAL_VERSION, "dataset": str(ds), "split": split,
-        "device": device, "checkpoint_step": int(checkpoint.stem.split("-")[-1]),
-        "checkpoint": checkpoint.relative_to(run).as_posix(), "algo": cfg.algo,
-        "train_on": cfg.train_on, "seed": cfg.seed, "segments": len(union), "slices": slices,
-        "actions": {"bins": episodes.policy_actions.edges(), "bound_tolerance": BOUND_TOLERANCE,
-                    "policy": episodes.policy_actions.record(),
-                    "log": episodes.log_actions.record()},
+        "format": EVAL_FORMAT,
+        "version": EVAL_VERSION,
+        "dataset": str(ds),
+        "split": split,
+        "device": device,
+        "checkpoint_step": int(checkpoint.stem.split("-")[-1]),
+        "checkpoint": checkpoint.relative_to(run).as_posix(),
+        "algo": cfg.algo,
+        "train_on": cfg.train_on,
+        "seed": cfg.seed,
+        "segments": len(union),
+        "slices": slices,
+        "actions": {
+            "bins": episodes.policy_actions.edges(),
+            "bound_tolerance": BOUND_TOLERANCE,
+            "policy": episodes.policy_actions.record(),
+            "log": episodes.log_actions.record(),
+        },
     }
     write_json_atomic(run / EVAL_FILE, result)
     log.info("evaluated %s on %d %s segments of %s", run, len(union), split, ds)
@@ -348,8 +369,9 @@ def read_eval(run: Path | str) -> dict[str, Any]:
     """``RUN/eval.json``; FileNotFoundError (``run bcsac evaluate RUN``) when absent."""
     path = Path(run) / EVAL_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{run} was never evaluated (no {EVAL_FILE}): run bcsac evaluate "
-                                f"{run}")
+        raise FileNotFoundError(
+            f"{run} was never evaluated (no {EVAL_FILE}): run bcsac evaluate {run}"
+        )
     data = json.loads(path.read_text())
     if data.get("format") != EVAL_FORMAT or int(data.get("version", 0)) > EVAL_VERSION:
         raise ValueError(f"{path} is not an evaluation this bcsac reads")

@@ -1,4 +1,4 @@
-"""The learner: gradient updates of BC-SAC, SAC and BC (SPEC section 7).
+"""The learner: gradient updates of BC-SAC, SAC and BC (Lu et al. 2022; docs/training.md).
 
 - **RL update** (bc-sac, sac), on a batch of the rollout replay: the twin critic on the soft
   Bellman target (target critic, -alpha log pi), then the actor on E[alpha log pi - min Q], then

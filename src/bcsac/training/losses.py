@@ -1,5 +1,5 @@
-"""The BC-SAC losses (SPEC section 7): pure functions on tensors plus two helpers that run the
-networks for one SAC critic or actor step.
+"""The BC-SAC losses (Lu et al. 2022; docs/training.md): pure functions on tensors plus two
+helpers that run the networks for one SAC critic or actor step.
 
 Shapes: N transitions, 2 unit action dimensions. ``alpha`` (the entropy temperature) is a float
 or a 0-d tensor and is used as given: pass ``log_alpha.exp().detach()`` to the critic and actor

@@ -1,4 +1,4 @@
-"""``bcsac report``: the paper's results table (SPEC section 8) from evaluated runs.
+"""``bcsac report``: the paper's results table (Lu et al. 2022, Table 1) from evaluated runs.
 
 Runs are grouped by (algo, train_on) over their seeds; each group gets the mean and sample
 standard deviation (ddof 1; 0 with one seed) of its failure rate per slice and of its route
@@ -49,7 +49,7 @@ REPORT_VERSION = 1
 REPORT_FILES = ("results.md", "failure_vs_difficulty.png", "actions.png", "report.json")
 METHOD_NAMES = {"bc": "BC", "sac": "SAC", "bc-sac": "BC-SAC", "mgail": "MGAIL"}
 METHOD_ORDER = ("bc", "mgail", "sac", "bc-sac")
-"""Rows within a training bucket, as in SPEC section 8."""
+"""Rows within a training bucket, as in the paper's Table 1."""
 TRAIN_ORDER = ("all", "top10", "top1", "top50")
 DASH = "–"
 EVENTS = {

@@ -1,4 +1,4 @@
-"""``bcsac train``: the actor-learner loop of BC-SAC, SAC and BC (SPEC section 7).
+"""``bcsac train``: the actor-learner loop of BC-SAC, SAC and BC (Lu et al. 2022; docs/training.md).
 
 **Data.** The training bucket (``train_on``) of the dataset's train split feeds both sides:
 
@@ -61,8 +61,11 @@ ProgressFn = Callable[[int, int, dict[str, float]], None]
 
 def training_segments(ds: Path, train_on: str) -> list[str]:
     """Sorted train-split segment ids of the bucket ``train_on`` (``all``: every one)."""
-    ids = split_segment_ids(ds, "train") if train_on == "all" else bucket_members(
-        ds, "train", train_on)
+    ids = (
+        split_segment_ids(ds, "train")
+        if train_on == "all"
+        else bucket_members(ds, "train", train_on)
+    )
     if not ids:
         raise ValueError(f"{ds}: bucket {train_on!r} of the train split is empty")
     return ids
@@ -73,8 +76,10 @@ def _check_dataset(ds: Path, cfg: TrainConfig) -> dict[str, Any]:
     if "actions" not in manifest.get("tables", {}):
         raise FileNotFoundError(f"{ds} has no actions table; run bcsac infer-actions {ds} first")
     if cfg.train_on != "all" and "buckets" not in manifest.get("tables", {}):
-        raise FileNotFoundError(f"{ds} has no buckets table (--train-on {cfg.train_on}); run "
-                                f"bcsac difficulty label/train/score and bcsac bucket {ds} first")
+        raise FileNotFoundError(
+            f"{ds} has no buckets table (--train-on {cfg.train_on}); run "
+            f"bcsac difficulty label/train/score and bcsac bucket {ds} first"
+        )
     return manifest
 
 
@@ -89,18 +94,26 @@ def _identity(config: dict[str, Any]) -> dict[str, Any]:
 
 def _open_run(run: Path, ds: Path, cfg: TrainConfig, resume: bool) -> dict[str, Any]:
     """Create ``run`` (or check that it is this run, when resuming) -> its run.json."""
-    want: dict[str, Any] = {"dataset": str(ds.resolve()), "config": to_dict(cfg),
-                            "config_hash": config_hash(cfg)}
+    want: dict[str, Any] = {
+        "dataset": str(ds.resolve()),
+        "config": to_dict(cfg),
+        "config_hash": config_hash(cfg),
+    }
     if (run / "run.json").is_file():
         info = read_run(run)
         if not resume:
-            raise FileExistsError(f"{run} already holds a run; pass --resume to continue it or "
-                                  f"choose another --out")
-        if (_identity(info["config"]) != _identity(want["config"])
-                or info["dataset"] != want["dataset"]):
-            raise ValueError(f"{run} was started with another dataset or config; it cannot be "
-                             "resumed with these (its config is in run.json; only "
-                             f"{', '.join(RESUMABLE_CHANGES)} may change)")
+            raise FileExistsError(
+                f"{run} already holds a run; pass --resume to continue it or choose another --out"
+            )
+        if (
+            _identity(info["config"]) != _identity(want["config"])
+            or info["dataset"] != want["dataset"]
+        ):
+            raise ValueError(
+                f"{run} was started with another dataset or config; it cannot be "
+                "resumed with these (its config is in run.json; only "
+                f"{', '.join(RESUMABLE_CHANGES)} may change)"
+            )
         if info.get("status") == "done" and int(info.get("step", 0)) >= cfg.steps:
             return info
         info.update(want, status="running")
@@ -111,13 +124,21 @@ def _open_run(run: Path, ds: Path, cfg: TrainConfig, resume: bool) -> dict[str, 
     return info
 
 
-def _specs(ds: Path, ids: list[str], cfg: TrainConfig, salt: int,
-           obs_cfg: ObservationConfig) -> list[WorkerSpec]:
+def _specs(
+    ds: Path, ids: list[str], cfg: TrainConfig, salt: int, obs_cfg: ObservationConfig
+) -> list[WorkerSpec]:
     return [
-        WorkerSpec(ds=str(ds), split="train", segment_ids=tuple(ids),
-                   num_envs=cfg.envs_per_worker, seed=cfg.seed * 1000 + 17 * salt + w,
-                   sim_cfg=SimConfig(), reward_cfg=RewardConfig(), obs_cfg=obs_cfg,
-                   net_cfg=cfg.network)
+        WorkerSpec(
+            ds=str(ds),
+            split="train",
+            segment_ids=tuple(ids),
+            num_envs=cfg.envs_per_worker,
+            seed=cfg.seed * 1000 + 17 * salt + w,
+            sim_cfg=SimConfig(),
+            reward_cfg=RewardConfig(),
+            obs_cfg=obs_cfg,
+            net_cfg=cfg.network,
+        )
         for w in range(max(cfg.num_workers, 1))
     ]
 
@@ -161,8 +182,11 @@ class _Loop:
         self.rl = cfg.algo != "bc"
         self.demos = _fill_demos(ds, self.ids, cfg, self.obs_cfg) if cfg.algo != "sac" else None
         self.replay = ReplayBuffer(cfg.replay_capacity, self.obs_cfg, seed=cfg.seed + 3)
-        self.limiter = RateLimiter(cfg.samples_per_insert, min(cfg.min_replay, cfg.replay_capacity),
-                                   error_buffer=float(cfg.batch_size))
+        self.limiter = RateLimiter(
+            cfg.samples_per_insert,
+            min(cfg.min_replay, cfg.replay_capacity),
+            error_buffer=float(cfg.batch_size),
+        )
         self.ds = ds
         self.stats = EpisodeStats()
         self.env_steps = 0
@@ -215,8 +239,12 @@ class _Loop:
     def counters(self) -> dict[str, float]:
         out = {f"updates_{k}": float(v) for k, v in self.learner.counts.items()}
         if self.rl:
-            out.update(replay_size=float(len(self.replay)), inserts=float(self.limiter.inserts),
-                       samples=float(self.limiter.samples), env_steps=float(self.env_steps))
+            out.update(
+                replay_size=float(len(self.replay)),
+                inserts=float(self.limiter.inserts),
+                samples=float(self.limiter.samples),
+                env_steps=float(self.env_steps),
+            )
             if self.limiter.inserts > self.limiter.min_size_to_sample:
                 out["sample_insert_ratio"] = self.limiter.ratio
             if self.stats.episodes:
@@ -224,9 +252,15 @@ class _Loop:
         return out
 
     def checkpoint(self) -> None:
-        save_checkpoint(self.run, self.learner.updates, {
-            "policy": self.learner.policy_state(), "learner": self.learner.state_dict(),
-            "config_hash": config_hash(self.cfg)})
+        save_checkpoint(
+            self.run,
+            self.learner.updates,
+            {
+                "policy": self.learner.policy_state(),
+                "learner": self.learner.state_dict(),
+                "config_hash": config_hash(self.cfg),
+            },
+        )
 
     def close(self) -> None:
         if self.pool is not None:
@@ -286,8 +320,13 @@ def train(
         finally:
             loop.close()
             metrics.close()
-    info.update(status="done", step=loop.learner.updates, device=device,
-                counts=dict(loop.learner.counts), final=metrics.last,
-                finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    info.update(
+        status="done",
+        step=loop.learner.updates,
+        device=device,
+        counts=dict(loop.learner.counts),
+        final=metrics.last,
+        finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+    )
     write_run(run, {k: v for k, v in info.items() if k not in ("format", "version")})
     return read_run(run)
