@@ -6,9 +6,8 @@
   and above the strongest acceleration). Unit 0 is steer 0 and accel 0, so an untrained actor
   whose mean is near 0 keeps its speed, and exploration noise that is zero-mean in unit space is
   zero-mean in m/s^2 too, except where it is clipped at +4 m/s^2 (a map with a different scale on
-  each side, -8 below 0 and +4 above, made zero-mean noise brake on average: 16-42 % of noisy
-  steps reversed before the bicycle stopped at 0). Bounds that do not straddle 0 are mapped
-  affinely;
+  each side, -8 below 0 and +4 above, made zero-mean noise brake on average). Bounds that do not
+  straddle 0 are mapped affinely;
 - :class:`ActionGrid`: the BC baseline's 31 x 7 = 217 discrete actions, evenly spaced over the
   same bounds including the endpoints, indexed steer-major (``index = steer_bin * 7 + accel_bin``).
 
