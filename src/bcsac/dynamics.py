@@ -301,3 +301,41 @@ def step_torch(
         ],
         dim=-1,
     )
+
+
+@dataclass(frozen=True)
+class IdmParams:
+    """The Intelligent Driver Model's parameters (Treiber et al. 2000), shared by the ``idm``
+    ego policy and the reactive agents (:mod:`bcsac.sim.reactive`)."""
+
+    max_accel_mps2: float = 1.5
+    """a: comfortable acceleration."""
+    comfort_brake_mps2: float = 2.0
+    """b: comfortable deceleration."""
+    time_headway_s: float = 1.5
+    """T: desired time gap."""
+    min_gap_m: float = 2.0
+    """s0: standstill gap."""
+
+
+def idm_accel(
+    speed_mps: torch.Tensor,
+    lead_speed_mps: torch.Tensor,
+    gap_m: torch.Tensor,
+    desired_speed_mps: torch.Tensor,
+    params: IdmParams,
+) -> torch.Tensor:
+    """The IDM acceleration (m/s^2) of followers behind leads ``gap_m`` ahead (bumper to bumper;
+    +inf: no lead, the free-road term only). All tensors broadcast against each other (...).
+
+        s*   = s0 + v T + v (v - v_lead) / (2 sqrt(a b))
+        accel = a (1 - max(v / v0, 0)^4 - (max(s*, 0) / gap)^2)
+
+    Unbounded below (a gap near 0 asks for any braking); callers clip it."""
+    v, a, b = speed_mps, params.max_accel_mps2, params.comfort_brake_mps2
+    closing = v * (v - lead_speed_mps) / (2 * (a * b) ** 0.5)
+    s_star = params.min_gap_m + v * params.time_headway_s + closing
+    interaction = torch.where(
+        torch.isfinite(gap_m), (s_star.clamp(min=0) / gap_m) ** 2, torch.zeros_like(v)
+    )
+    return a * (1.0 - (v / desired_speed_mps).clamp(min=0) ** 4 - interaction)

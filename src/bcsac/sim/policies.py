@@ -3,7 +3,8 @@
 - ``expert``: replays the inferred actions of the dataset's ``actions`` table;
 - ``const-vel``: zero steer and zero acceleration (keeps speed and heading);
 - ``idm``: pure-pursuit steering along the route and the Intelligent Driver Model's acceleration
-  behind the nearest agent ahead in its corridor (it does not stop for traffic lights);
+  (:func:`bcsac.dynamics.idm_accel`) behind the nearest agent ahead in its corridor (it does not
+  stop for traffic lights);
 - ``tracker``: follows the logged ego trajectory in closed loop: the expert's inferred action as
   feedforward plus pure-pursuit steering and speed / along-route position feedback, so it equals
   the expert on the log and steers back to it from anywhere near it (the labeller of the
@@ -21,7 +22,7 @@ from typing import Protocol
 
 import torch
 
-from bcsac.dynamics import step_torch
+from bcsac.dynamics import IdmParams, idm_accel, step_torch
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import action_bounds, route_position
 from bcsac.sim.observations import Observation
@@ -145,13 +146,13 @@ class IdmPolicy:
     """Longest look-ahead distance."""
     min_desired_speed_mps: float = 5.0
     """Desired speed = max(this, the fastest logged ego speed: a speed-limit proxy)."""
-    max_accel_mps2: float = 1.5
+    max_accel_mps2: float = IdmParams.max_accel_mps2
     """IDM a: comfortable acceleration."""
-    comfort_brake_mps2: float = 2.0
+    comfort_brake_mps2: float = IdmParams.comfort_brake_mps2
     """IDM b: comfortable deceleration."""
-    time_headway_s: float = 1.5
+    time_headway_s: float = IdmParams.time_headway_s
     """IDM T: desired time gap."""
-    min_gap_m: float = 2.0
+    min_gap_m: float = IdmParams.min_gap_m
     """IDM s0: standstill gap."""
     corridor_half_width_m: float = 1.5
     """An agent is 'ahead' when its centre is within this of the ego's heading line, plus half its
@@ -185,14 +186,14 @@ class IdmPolicy:
         lead_speed = cos_h[:, 0] * vel[:, 0] + sin_h[:, 0] * vel[:, 1]
         v = ego[:, 3]
         v0 = scene.ego_log[:, :, 3].amax(dim=1).clamp(min=self.min_desired_speed_mps)
-        a, b = self.max_accel_mps2, self.comfort_brake_mps2
-        closing = v * (v - lead_speed) / (2 * (a * b) ** 0.5)
-        s_star = self.min_gap_m + v * self.time_headway_s + closing
-        interaction = torch.where(
-            torch.isfinite(gap_min), (s_star.clamp(min=0) / gap_min) ** 2, torch.zeros_like(v)
-        )
-        accel = a * (1.0 - (v / v0).clamp(min=0) ** 4 - interaction)
+        accel = idm_accel(v, lead_speed, gap_min, v0, self.idm())
         return torch.maximum(accel, -v.clamp(min=0) / scene.dt_s)  # brake to a stop, not reverse
+
+    def idm(self) -> IdmParams:
+        """This policy's IDM parameters."""
+        return IdmParams(
+            self.max_accel_mps2, self.comfort_brake_mps2, self.time_headway_s, self.min_gap_m
+        )
 
 
 @dataclass(frozen=True)
