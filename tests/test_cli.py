@@ -283,6 +283,32 @@ def test_simulate_bad_requests_exit_2(sim_ds: Path, tmp_path: Path) -> None:
     assert missing.exit_code == 2 and "does not exist" in missing.output
 
 
+def test_simulate_with_reactive_agents(sim_ds: Path) -> None:
+    """--agents idm gives what simulate_split gives with SimConfig(agents="idm") (not the log
+    mode's numbers); the flag wins over --set only when given; a bad mode exits 2."""
+    from bcsac.sim.config import SimConfig
+    from bcsac.sim.policies import make_policy
+    from bcsac.sim.rollout import simulate_split
+
+    args = (str(sim_ds), "-p", "const-vel")
+    reactive, logged = _simulate_json(*args, "--agents", "idm"), _simulate_json(*args)
+    assert reactive["agents"] == "idm" and logged["agents"] == "log"
+    expected = simulate_split(
+        sim_ds, [make_policy("const-vel")], "train", sim_cfg=SimConfig(agents="idm")
+    )
+    assert reactive["summaries"] == json.loads(json.dumps(expected))
+    assert reactive["summaries"]["const-vel"] != logged["summaries"]["const-vel"]
+    assert reactive["summaries"]["log"] == logged["summaries"]["log"]  # the log row: log agents
+    assert _simulate_json(*args, "--set", "agents=idm")["summaries"] == reactive["summaries"]
+    flag = _simulate_json(*args, "--set", "agents=idm", "--agents", "log")
+    assert flag["agents"] == "log" and flag["summaries"] == logged["summaries"]
+    table = runner.invoke(app, ["simulate", *args, "--agents", "idm"], terminal_width=200)
+    assert table.exit_code == 0 and "agents idm" in table.stdout
+    bad = runner.invoke(app, ["simulate", *args, "--agents", "smart"], terminal_width=200)
+    assert bad.exit_code == 2 and "unknown agents mode 'smart': use log or idm" in bad.output
+    assert "--agents" in runner.invoke(app, ["simulate", "--help"], terminal_width=200).stdout
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_simulate_cuda_without_a_gpu_exits_2(sim_ds: Path) -> None:
     result = runner.invoke(app, ["simulate", str(sim_ds), "--device", "cuda"], terminal_width=200)
@@ -331,6 +357,29 @@ def test_render_png_and_found_split(sim_ds: Path, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert f"{seg} (train), idm" in result.output
+
+
+def test_render_with_reactive_agents_draws_them(
+    sim_ds: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from bcsac.sim import render
+    from bcsac.sim.build import load_scenes
+
+    drawn = []
+    figure = render.figure
+    monkeypatch.setattr(
+        render, "figure", lambda scene, *a, **k: drawn.append(scene) or figure(scene, *a, **k)
+    )
+    seg, out = _train_ids(sim_ds)[1], tmp_path / "scene.png"  # const-vel: an agent reacts
+    args = ["render", str(sim_ds), seg, "-p", "const-vel", "--out", str(out)]
+    result = runner.invoke(app, [*args, "--agents", "idm"], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (scene,) = drawn  # the agents as simulated, not as logged
+    logged = load_scenes(sim_ds, "train", [seg])
+    assert not torch.equal(scene.agent_xy, logged.agent_xy)
+    bad = runner.invoke(app, [*args, "--agents", "x"], terminal_width=200)
+    assert bad.exit_code == 2 and "unknown agents mode 'x'" in bad.output
 
 
 def test_render_gif_has_a_frame_every_n_steps(sim_ds: Path, tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from bcsac.cli import app
@@ -121,3 +122,40 @@ def test_train_help_teaches() -> None:
     assert result.exit_code == 0
     for word in ("--algo", "--train-on", "--resume", "samples_per_insert", "il_every"):
         assert word in result.stdout
+
+
+def test_evaluate_with_reactive_agents_keeps_the_log_evaluation(
+    sim_ds: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--agents idm simulates with reactive agents and writes RUN/eval-idm.json, leaving the
+    RUN/eval.json that bcsac report reads as it was."""
+    from bcsac.training import evaluate as evaluate_mod
+    from bcsac.training.evaluate import read_eval
+    from tests.training.test_evaluate import make_run
+
+    run = make_run(tmp_path / "run", sim_ds, seed=3)
+    args = ["evaluate", str(run), "--on", "all", "--device", "cpu", "--json"]
+    base = runner.invoke(app, args)
+    assert base.exit_code == 0, base.output
+    first = (run / "eval.json").read_text()
+    modes: list[str] = []
+    simulate = evaluate_mod.run_episodes
+
+    def spy(scene, policy, sim_cfg, **kwargs):  # type: ignore[no-untyped-def]
+        modes.append(sim_cfg.agents)
+        return simulate(scene, policy, sim_cfg, **kwargs)
+
+    monkeypatch.setattr(evaluate_mod, "run_episodes", spy)
+    reactive = runner.invoke(app, [*args, "--agents", "idm"])
+    assert reactive.exit_code == 0, reactive.output
+    data = json.loads(reactive.stdout)
+    assert modes and set(modes) == {"idm"} and data["agents"] == "idm"
+    assert json.loads((run / "eval-idm.json").read_text()) == data == read_eval(run, "idm")
+    assert (run / "eval.json").read_text() == first and read_eval(run)["agents"] == "log"
+    assert data["slices"]["all"]["log"] == json.loads(first)["slices"]["all"]["log"]
+    shown = runner.invoke(app, [*args[:-1], "--agents", "idm"], terminal_width=200)
+    assert shown.exit_code == 0 and "agents idm" in shown.stdout
+    report = runner.invoke(app, ["report", str(run), "--out", str(tmp_path / "rep")])
+    assert report.exit_code == 0, report.output
+    bad = runner.invoke(app, [*args, "--agents", "nope"])
+    assert bad.exit_code == 2 and "unknown agents mode 'nope'" in bad.output

@@ -440,6 +440,18 @@ BucketOpt = Annotated[
 SegmentsOpt = Annotated[
     str | None, typer.Option("--segments", help="Only these segment ids, comma-separated.")
 ]
+AgentsOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--agents",
+        help=(
+            "How the other agents move: log (replay their log exactly, the paper's setting) or "
+            "idm (replay it until the log would drive one into the simulated ego, then brake "
+            "behind the ego along its logged path; docs/simulator.md, Reactive agents). "
+            "Default: the config's agents field, log."
+        ),
+    ),
+]
 ThreadsOpt = Annotated[
     int | None,
     typer.Option("--threads", help="torch CPU threads (default 1 unless OMP_NUM_THREADS)."),
@@ -500,23 +512,24 @@ def simulate(
     batch_size: Annotated[int, typer.Option("--batch-size", help="Segments at once.")] = 256,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
+    agents: AgentsOpt = None,
     cfg_file: SimConfigOpt = None,
     overrides: SetOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run policies closed-loop over a split and compare their failure rates with the log.
 
-    Every segment is driven by each policy (the other agents replay their log) and judged by
-    collision, off-road, near miss and route progress; the row "log (as recorded)" judges the
-    logged ego the same way.
+    Every segment is driven by each policy (the other agents replay their log, or react to the
+    ego with --agents idm) and judged by collision, off-road, near miss and route progress; the
+    row "log (as recorded)" judges the logged ego the same way, against the logged agents.
 
-    Example:  bcsac simulate ds/ --policy idm --policy const-vel --split test
+    Example:  bcsac simulate ds/ --policy idm --policy const-vel --split test --agents idm
     """
     from bcsac.sim.config import SimConfig
     from bcsac.sim.pipeline import plan_simulation
     from bcsac.sim.pipeline import simulate as run_simulate
 
-    cfg = _config(SimConfig, cfg_file, "sim", overrides or [])
+    cfg = _with_agents(_config(SimConfig, cfg_file, "sim", overrides or []), agents)
     ids = [s.strip() for s in segments.split(",") if s.strip()] if segments is not None else None
     try:
         plan = plan_simulation(
@@ -539,8 +552,21 @@ def simulate(
     _print_sim_summary(report)
 
 
+def _with_agents(cfg: Any, agents: str | None) -> Any:
+    """``cfg`` (a SimConfig) with ``agents`` when the flag was given; exit 2 for a bad one."""
+    if agents is None:
+        return cfg
+    import dataclasses
+
+    try:
+        return dataclasses.replace(cfg, agents=agents)
+    except ValueError as exc:
+        raise _fail(str(exc)) from exc
+
+
 def _print_sim_summary(report: dict[str, Any]) -> None:
-    title = f"simulate {report['ds']} ({report['split']}, {report['segments']} segments)"
+    agents = "" if report.get("agents", "log") == "log" else f", agents {report['agents']}"
+    title = f"simulate {report['ds']} ({report['split']}, {report['segments']} segments{agents})"
     table = Table(title=title, caption=_CAPTION, box=box.SIMPLE_HEAD)  # 80 columns: 4 policies
     table.add_column("metric")
     summaries = list(report["summaries"].items())
@@ -565,6 +591,7 @@ def render(
     ] = None,
     every: Annotated[int, typer.Option("--every", help="GIF: one frame every N steps.")] = 3,
     device: DeviceOpt = "auto",
+    agents: AgentsOpt = None,
     cfg_file: SimConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -578,7 +605,7 @@ def render(
     from bcsac.sim.config import SimConfig
     from bcsac.sim.pipeline import render_segment
 
-    cfg = _config(SimConfig, cfg_file, "sim", overrides or [])
+    cfg = _with_agents(_config(SimConfig, cfg_file, "sim", overrides or []), agents)
     try:
         report = render_segment(
             ds, segment_id, out, policy, split, every=every, cfg=cfg, device=device
@@ -980,24 +1007,35 @@ def evaluate_cmd(
         Path | None, typer.Option("--ds", help="Evaluate on another dataset (default: the run's).")
     ] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    agents: AgentsOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Drive a trained policy over the test slices: failure, collision, off-road, progress.
 
-    Writes RUN/eval.json (also the policy's and the log's action histograms for bcsac report).
+    Writes RUN/eval.json (also the policy's and the log's action histograms for bcsac report);
+    with --agents idm (other agents that react to the ego) RUN/eval-idm.json instead, so the
+    non-reactive evaluation that bcsac report reads stays as it is.
 
     Example:  bcsac evaluate runs/a --on top1,top10,all --json
     """
+    from bcsac.sim.config import SimConfig
     from bcsac.sim.pipeline import check_device
     from bcsac.training.evaluate import evaluate
 
+    mode = _with_agents(SimConfig(), agents).agents
     slices = tuple(s.strip() for s in on.split(",") if s.strip())
     try:
         dev = check_device(device)
         result = _run_with_progress(
             "evaluate",
             lambda on_progress: evaluate(
-                run, on=slices, split=split, ds=ds, device=dev, on_progress=on_progress
+                run,
+                on=slices,
+                split=split,
+                ds=ds,
+                device=dev,
+                on_progress=on_progress,
+                agents=mode,
             ),
         )
     except (FileNotFoundError, ValueError, KeyError) as exc:
@@ -1007,8 +1045,9 @@ def evaluate_cmd(
 
 def _print_eval(result: dict[str, Any], run: Path) -> None:
     slices = result.get("slices", {})
+    agents = "" if result.get("agents", "log") == "log" else f", agents {result['agents']}"
     for who, label in (("policy", "policy"), ("log", "log (as recorded)")):
-        title = f"bcsac evaluate {run} ({result.get('split')}): {label}"
+        title = f"bcsac evaluate {run} ({result.get('split')}{agents}): {label}"
         table = Table(title=title, caption=_CAPTION, box=box.SIMPLE_HEAD)
         table.add_column(who)
         for name in slices:

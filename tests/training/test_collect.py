@@ -40,6 +40,11 @@ def obs_actor(obs: Observation) -> torch.Tensor:
     return torch.stack([steer, accel], dim=-1)
 
 
+def brake_actor(obs: Observation) -> torch.Tensor:
+    """Straight ahead, full braking."""
+    return torch.tensor([[0.0, -1.0]]).expand(obs.ego.shape[0], 2)
+
+
 def _same(a: Transitions, b: Transitions) -> bool:
     return all(
         torch.equal(x, y)
@@ -113,14 +118,20 @@ def test_expert_actions_give_the_expert_rewards(sim_ds: Path) -> None:
     assert worker.take_stats().episodes == 8
 
 
-def test_resume_continues_exactly(sim_ds: Path) -> None:
-    whole = RolloutWorker(sim_ds, "train", num_envs=2, seed=5)
-    first = whole.run(obs_actor, 40)
+@pytest.mark.parametrize("agents", ["log", "idm"])
+def test_resume_continues_exactly(sim_ds: Path, agents: str) -> None:
+    cfg = SimConfig(agents=agents)
+    actor = obs_actor if agents == "log" else brake_actor  # braking: followers react
+    whole = RolloutWorker(sim_ds, "train", num_envs=2, seed=5, sim_cfg=cfg)
+    first = whole.run(actor, 40)
     state = whole.state_dict()
-    rest = whole.run(obs_actor, T)  # crosses into a second episode
-    resumed = RolloutWorker(sim_ds, "train", num_envs=2, seed=123)
+    sim = whole.simulator
+    assert sim is not None and (sim.agents is not None) == (agents == "idm")
+    assert agents == "log" or (sim.agents is not None and sim.agents.reactive.any())
+    rest = whole.run(actor, T)  # crosses into a second episode
+    resumed = RolloutWorker(sim_ds, "train", num_envs=2, seed=123, sim_cfg=cfg)
     resumed.load_state_dict(state)
-    again = resumed.run(obs_actor, T)
+    again = resumed.run(actor, T)
     assert first.num == 80 and _same(rest, again)
     assert resumed.total_stats == whole.total_stats and resumed.env_steps == whole.env_steps
     assert resumed.current_segment_ids == whole.current_segment_ids

@@ -43,6 +43,22 @@ class SimConfig:
     """Actions are clipped to this braking."""
     max_accel_mps2: float = 4.0
     """Actions are clipped to this acceleration."""
+    agents: str = "log"
+    """How the other agents move: ``log`` replays their log exactly (non-reactive, the paper's
+    setting); ``idm`` replays it until the log would drive an agent into the simulated ego, then
+    that agent follows its logged path with IDM speed control behind the ego (docs/simulator.md,
+    "Reactive agents"; :mod:`bcsac.sim.reactive`)."""
+
+    def __post_init__(self) -> None:
+        if self.agents not in AGENT_MODES:
+            raise ValueError(
+                f"unknown agents mode {self.agents!r}: use {' or '.join(AGENT_MODES)} "
+                "(log: the other agents replay their log; idm: they react to the ego)"
+            )
+
+
+AGENT_MODES = ("log", "idm")
+"""The values of :attr:`SimConfig.agents`."""
 
 
 @dataclass(frozen=True)

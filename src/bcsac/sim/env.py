@@ -1,8 +1,10 @@
 """The batched closed-loop simulator: B segments step together.
 
 The ego moves by the shared bicycle model (:func:`bcsac.dynamics.step_torch`) under the policy's
-actions; every other agent replays its log at the same step and exists where its valid mask says.
-Each step yields the safety metrics of the new state, the reward, and (on request) the ego-centric
+actions; every other agent replays its log at the same step and exists where its valid mask says
+(``SimConfig.agents = "log"``), or, with ``"idm"``, replays it until the log would drive it into
+the ego and then brakes behind the ego along its logged path (:mod:`bcsac.sim.reactive`). Each
+step yields the safety metrics of the new state, the reward, and (on request) the ego-centric
 observation. No Python loop over segments or agents: one step is a fixed number of tensor ops.
 
 :class:`Simulator` is a thin stateful wrapper over the pure functions of this module.
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -20,7 +23,14 @@ from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.geometry import RouteTable
 from bcsac.sim.kernel import StepKernel
 from bcsac.sim.metrics import StepMetrics, step_metrics
-from bcsac.sim.observations import Observation, backfill_trail, observe, past_states
+from bcsac.sim.observations import (
+    Observation,
+    backfill_trail,
+    observe,
+    observers_of,
+    past_states,
+)
+from bcsac.sim.reactive import AgentStep, ReactiveAgents
 from bcsac.sim.rewards import reward
 from bcsac.sim.scene import Scene
 
@@ -83,6 +93,17 @@ def evaluate_pose_reference(
     )
 
 
+def write_agent_step(scene: Scene, step: AgentStep) -> None:
+    """Carry the agent poses a :class:`~bcsac.sim.reactive.ReactiveAgents` wrote into ``scene``
+    at ``step.t`` into the scene's packed copies made so far (its :class:`StepKernel` and
+    Observers); packs made later read the scene's tensors themselves."""
+    kernel = _KERNELS.get(id(scene))
+    if kernel is not None:
+        kernel.agents.write(step.t, step.reactive, step.xy, step.heading)
+    for observer in observers_of(scene):
+        observer.write_agents(step.t, step.reactive, step.xy, step.heading, step.vel)
+
+
 _ROUTES: dict[int, RouteTable] = {}
 
 
@@ -103,7 +124,12 @@ def route_position(scene: Scene, pose: torch.Tensor) -> torch.Tensor:
 
 
 class Simulator:
-    """B segments of a :class:`Scene`, stepped together. ``reset()`` then ``step(action)`` x T."""
+    """B segments of a :class:`Scene`, stepped together. ``reset()`` then ``step(action)`` x T.
+
+    :attr:`scene` is what the simulator steps on: the given scene with ``sim_cfg.agents ==
+    "log"``; with ``"idm"`` a copy of it whose agent poses at steps 1 .. t are the reactive
+    agents' (:attr:`agents`; the metrics, the observations and a policy given :attr:`scene` see
+    them), back to the log at every :meth:`reset`. :attr:`log_scene` is the given scene."""
 
     def __init__(
         self,
@@ -112,8 +138,13 @@ class Simulator:
         reward_cfg: RewardConfig | None = None,
         obs_cfg: ObservationConfig | None = None,
     ) -> None:
-        self.scene = scene
+        self.log_scene = self.scene = scene
         self.sim_cfg = sim_cfg or SimConfig()
+        self.agents: ReactiveAgents | None = None
+        """The reactive agents (None: the agents replay their log)."""
+        if self.sim_cfg.agents == "idm":
+            self.agents = ReactiveAgents(scene)
+            self.scene = self.agents.scene
         self.reward_cfg = reward_cfg or RewardConfig()
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.wheelbase_m = self.sim_cfg.wheelbase_fraction * scene.ego_size[:, 0]
@@ -131,7 +162,10 @@ class Simulator:
         return self.t >= self.scene.num_steps
 
     def reset(self, with_obs: bool = True) -> Observation | None:
-        """Back to step 0 at ``scene.ego_start``; returns the first observation if asked."""
+        """Back to step 0 at ``scene.ego_start`` (and the agents on their log); returns the
+        first observation if asked."""
+        if self.agents is not None:
+            self.scene = self.agents.reset()
         self.t = 0
         self.ego = self.scene.ego_start.clone()
         self.trail = backfill_trail(self.ego, self.scene.dt_s, self.obs_cfg)
@@ -150,6 +184,8 @@ class Simulator:
         action = torch.maximum(torch.minimum(action.to(self.ego.dtype), self.upper), self.lower)
         if self.trail.shape[1]:
             self.trail = torch.cat([self.trail[:, 1:], self.ego[:, None]], dim=1)
+        if self.agents is not None:  # they move against the ego of step t, as the policy did
+            write_agent_step(self.scene, self.agents.step(self.t, self.ego))
         self.ego = step_torch(
             self.ego, action, self.wheelbase_m, self.scene.dt_s, self.sim_cfg.rear_fraction
         )
@@ -160,3 +196,29 @@ class Simulator:
         self.last_s = s_now
         obs = self.observe() if with_obs else None
         return StepResult(self.ego, r, metrics, s_now - self.start_s, obs)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The episode in progress: step, ego state and trail, route positions (and the reactive
+        agents' state with ``agents == "idm"``), for :meth:`load_state_dict`."""
+        state: dict[str, Any] = {"t": self.t}
+        for name in _STATE:
+            state[name] = getattr(self, name).clone()
+        if self.agents is not None:
+            state["agents"] = self.agents.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue the episode of :meth:`state_dict` (on this simulator's scene and device); a
+        state without reactive agents starts them on their log at its step."""
+        self.t = int(state["t"])
+        for name in _STATE:
+            setattr(self, name, state[name].to(self.ego.device))
+        if self.agents is not None:
+            if state.get("agents") is None:
+                self.agents.restart(self.t)
+            else:
+                write_agent_step(self.scene, self.agents.load_state_dict(state["agents"], self.t))
+
+
+_STATE = ("ego", "trail", "start_s", "last_s")
+"""The tensors of :meth:`Simulator.state_dict`."""

@@ -69,6 +69,17 @@ class Agents:
             0.5 * scene.agent_size.norm(dim=-1),
         )
 
+    def write(self, t: int, mask: torch.Tensor, xy: torch.Tensor, heading: torch.Tensor) -> None:
+        """Overwrite the poses at step t where ``mask`` (B, A) holds with centres (B, A, 2) and
+        headings (B, A) (the reactive agents of :mod:`bcsac.sim.reactive`); in place."""
+        for packed, value in (
+            (self.x, xy[..., 0]),
+            (self.y, xy[..., 1]),
+            (self.cos, heading.cos()),
+            (self.sin, heading.sin()),
+        ):
+            packed[t] = torch.where(mask, value, packed[t])
+
 
 @dataclass(frozen=True)
 class Edges:

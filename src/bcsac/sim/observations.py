@@ -42,6 +42,7 @@ __all__ = [
     "Observer",
     "observe",
     "observer_for",
+    "observers_of",
     "ego_cell",
     "observation_shapes",
 ]
@@ -248,6 +249,21 @@ class Observer:
         pos, vel = 1.0 / self.cfg.position_scale_m, 1.0 / self.cfg.speed_scale_mps
         self._agent_scale = torch.tensor([pos, pos, 1, 1, vel, vel], dtype=dtype, device=h.device)
         self._agent_off = self._batch * n_a
+
+    def write_agents(
+        self,
+        t: int,
+        mask: torch.Tensor,
+        xy: torch.Tensor,
+        heading: torch.Tensor,
+        vel: torch.Tensor,
+    ) -> None:
+        """Overwrite the agent states at step t where ``mask`` (B, A) holds with centres
+        (B, A, 2), headings (B, A) and velocities (B, A, 2) (the reactive agents of
+        :mod:`bcsac.sim.reactive`); in place."""
+        dyn = torch.cat([xy, heading.cos()[..., None], heading.sin()[..., None], vel], -1)
+        row = self._agent_dyn[t]  # (B * A, 6)
+        row.copy_(torch.where(mask.reshape(-1, 1), dyn.reshape(-1, 6).to(row.dtype), row))
 
     def _pack_road(self, scene: Scene, dtype: torch.dtype) -> None:
         kind = _one_hot(scene.road_type, NUM_MAP_TYPES, dtype)
@@ -514,6 +530,12 @@ def observer_for(scene: Scene, cfg: ObservationConfig | None = None) -> Observer
         observer = _OBSERVERS[key] = Observer(scene, cfg)
         weakref.finalize(scene, _OBSERVERS.pop, key, None)
     return observer
+
+
+def observers_of(scene: Scene) -> list[Observer]:
+    """The :class:`Observer` of ``scene`` made so far, one per configuration (for a writer of
+    the scene's agents, :func:`bcsac.sim.env.write_agent_step`)."""
+    return [obs for (sid, _), obs in _OBSERVERS.items() if sid == id(scene)]
 
 
 def observe(

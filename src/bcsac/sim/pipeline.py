@@ -153,8 +153,9 @@ def simulate(
 ) -> dict[str, Any]:
     """Run ``plan``: every policy and the log over its segments -> a summary for printing.
 
-    ``{"ds", "split", "device", "threads", "segments", "summaries": {name: summary}}``, the
-    summaries as :func:`bcsac.sim.rollout.simulate_split` gives them (``log``: the logged ego).
+    ``{"ds", "split", "device", "threads", "agents", "segments", "summaries": {name:
+    summary}}``, the summaries as :func:`bcsac.sim.rollout.simulate_split` gives them (``log``:
+    the logged ego), ``agents`` the plan's ``SimConfig.agents``.
     """
     with cpu_threads(plan.device, plan.threads) as threads:
         summaries = simulate_split(
@@ -172,6 +173,7 @@ def simulate(
         "split": plan.split,
         "device": plan.device,
         "threads": threads,
+        "agents": plan.cfg.agents,
         "segments": len(plan.segment_ids),
         "summaries": summaries,
     }
@@ -222,11 +224,11 @@ def render_segment(
         scene = load_scenes(ds, split, [segment_id], cfg, device=device)
         rollout = run_episodes(scene, make_policy(name), cfg)
     if out.suffix.lower() == ".gif":
-        animation = render.animate(scene, rollout, 0, name, every=every)
+        animation = render.animate(rollout.scene, rollout, 0, name, every=every)
         render.write_gif(animation, out)
         frames = len(animation.states)
     else:
-        render.write_png(render.figure(scene, rollout, 0, name), out)
+        render.write_png(render.figure(rollout.scene, rollout, 0, name), out)
         frames = 1
     return RenderReport(out, segment_id, split, name, frames, _episode_summary(rollout))
 

@@ -39,6 +39,9 @@ class Rollout:
     """Per-step metrics, each field (B, T)."""
     episode: EpisodeMetrics
     """Per-segment results."""
+    scene: Scene
+    """The scene as simulated (:attr:`bcsac.sim.env.Simulator.scene`): the given one, or with
+    ``SimConfig.agents == "idm"`` a copy holding the reactive agents' poses at every step."""
 
 
 def expert_progress_m(scene: Scene) -> torch.Tensor:
@@ -63,13 +66,16 @@ def run_episodes(
     reward_cfg: RewardConfig | None = None,
     obs_cfg: ObservationConfig | None = None,
 ) -> Rollout:
-    """Run ``policy`` for the T steps of every segment at once (a loop over steps only)."""
+    """Run ``policy`` for the T steps of every segment at once (a loop over steps only). The
+    policy is given the scene as simulated (:attr:`Rollout.scene`: its agents are the reactive
+    ones with ``sim_cfg.agents == "idm"``)."""
     sim = Simulator(scene, sim_cfg, reward_cfg, obs_cfg)
     obs = sim.reset(with_obs=policy.needs_observation)
     states, rewards, per_step, route_s = [sim.ego], [], [], [sim.last_s]
     progress = torch.zeros_like(sim.start_s)
     for t in range(scene.num_steps):
-        result = sim.step(policy.act(scene, t, sim.ego, obs), with_obs=policy.needs_observation)
+        action = policy.act(sim.scene, t, sim.ego, obs)
+        result = sim.step(action, with_obs=policy.needs_observation)
         obs = result.obs
         states.append(result.ego)
         rewards.append(result.reward)
@@ -82,12 +88,15 @@ def run_episodes(
     episode = episode_metrics(
         steps, progress, expert_progress_m(scene), ego_speed_mps=ego[:, 1:, 3], red_light=red
     )
-    return Rollout(ego=ego, reward=torch.stack(rewards, dim=1), steps=steps, episode=episode)
+    reward = torch.stack(rewards, dim=1)
+    return Rollout(ego=ego, reward=reward, steps=steps, episode=episode, scene=sim.scene)
 
 
 @torch.inference_mode()
 def log_episode(scene: Scene, sim_cfg: SimConfig | None = None) -> EpisodeMetrics:
-    """The logged ego judged by the same metrics, at the same steps t = 1 ... T."""
+    """The logged ego judged by the same metrics, at the same steps t = 1 ... T, against the
+    logged agents (whatever ``sim_cfg.agents``: agents that react to the logged ego are their
+    log, up to the rare log that drives one into it)."""
     cfg = sim_cfg or SimConfig()
     log = scene.ego_log
     per_step = [evaluate_pose(scene, t, log[:, t], cfg) for t in range(1, scene.num_steps + 1)]
@@ -116,7 +125,8 @@ def simulate_split(
     device: str = "cpu",
     on_batch: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Every segment of ``split`` under each policy and as logged -> ``{name: summary}``.
+    """Every segment of ``split`` under each policy and as logged -> ``{name: summary}``; the
+    policies' other agents move as ``sim_cfg.agents`` says (the log row's replay their log).
 
     ``on_batch(done_segments, total_segments)`` is called after each batch.
     """

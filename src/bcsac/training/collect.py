@@ -258,15 +258,7 @@ class RolloutWorker:
             "pool_ids": list(self._pool_ids),
             "pool_left": self._pool_left,
             "index": None if self._index is None else self._index.clone(),
-            "sim": None
-            if sim is None
-            else {
-                "t": sim.t,
-                "ego": sim.ego.clone(),
-                "trail": sim.trail.clone(),
-                "start_s": sim.start_s.clone(),
-                "last_s": sim.last_s.clone(),
-            },
+            "sim": None if sim is None else sim.state_dict(),
             "episode": {k: v.clone() for k, v in self._episode.items()},
             "stats": asdict(self.stats),
             "total_stats": asdict(self.total_stats),
@@ -283,10 +275,7 @@ class RolloutWorker:
         if state["index"] is not None:
             self._start(state["index"])
             assert self._sim is not None
-            saved = state["sim"]
-            self._sim.t = int(saved["t"])
-            for name in ("ego", "trail", "start_s", "last_s"):
-                setattr(self._sim, name, saved[name].to(self.device))
+            self._sim.load_state_dict(state["sim"])
             self._episode = {k: v.to(self.device) for k, v in state["episode"].items()}
             self._obs = self._sim.observe()
         self.stats = EpisodeStats(**state["stats"])

@@ -1,5 +1,6 @@
 """``bcsac evaluate``: a trained run's policy over the difficulty slices of a split (the metrics of
-docs/metrics.md, the slices of the paper's Table 1), written to ``RUN/eval.json``.
+docs/metrics.md, the slices of the paper's Table 1), written to ``RUN/eval.json`` (with reactive
+other agents, ``agents="idm"``: ``RUN/eval-idm.json``, :func:`eval_file`).
 
 Every segment of the union of the requested slices is simulated once, in batches, under the run's
 policy (its deterministic mean action, or the BC arg-max) and judged as logged; each slice is then
@@ -9,7 +10,7 @@ the log's inferred expert actions are counted in fixed bins over the simulator's
 
 ``eval.json``::
 
-    {"format": "bcsac-eval", "version": 1, "dataset", "split", "device",
+    {"format": "bcsac-eval", "version": 1, "dataset", "split", "device", "agents",
      "checkpoint_step", "checkpoint", "algo", "train_on", "seed", "segments",
      "slices": {name: {"segments": n, "policy": {rates}, "log": {rates}}},
      "actions": {"bins": {"steer_rad": [edges], "accel_mps2": [edges]},
@@ -17,6 +18,10 @@ the log's inferred expert actions are counted in fixed bins over the simulator's
                  "policy": {"steps", "steer_rad": [counts], "accel_mps2": [counts],
                             "at_bound": {"steer_rad", "accel_mps2", "any"}},
                  "log": {... the same ...}}}
+
+``agents`` is how the other agents moved around the policy (``SimConfig.agents``: ``log``,
+replayed, or ``idm``, reactive; a file without it is ``log``); the ``log`` rows always judge the
+logged ego against the logged agents.
 
 ``rates`` are every figure of :func:`bcsac.sim.metrics.summarize` but ``episodes`` (the slice's
 ``segments``), None where undefined (all of them for an empty slice; a share of no segments,
@@ -68,6 +73,7 @@ __all__ = [
     "SLICES",
     "ActionRecorder",
     "ActionTally",
+    "eval_file",
     "evaluate",
     "read_eval",
     "slice_members",
@@ -78,6 +84,7 @@ log = logging.getLogger(__name__)
 EVAL_FORMAT = "bcsac-eval"
 EVAL_VERSION = 1
 EVAL_FILE = "eval.json"
+"""The evaluation with the agents replaying their log (what ``bcsac report`` reads)."""
 SLICES = ("top1", "top10", "top50", "all")
 """The paper's test slices, hardest first (``all``: every segment of the split)."""
 ACTION_NAMES = ("steer_rad", "accel_mps2")
@@ -280,29 +287,34 @@ class _Episodes:
         return EpisodeMetrics(**{f.name: getattr(done, f.name).cpu() for f in fields(done)})
 
 
+def eval_file(agents: str = "log") -> str:
+    """The file name of an evaluation with the other agents moving as ``agents`` (a
+    ``SimConfig.agents`` value): :data:`EVAL_FILE` for ``log``, ``eval-{agents}.json`` else."""
+    SimConfig(agents=agents)  # ValueError for an unknown mode
+    return EVAL_FILE if agents == "log" else f"eval-{agents}.json"
+
+
 def _simulate(
     ds: Path,
     split: str,
     union: list[str],
     policy: Policy,
+    episodes: _Episodes,
     device: str,
     batch_size: int,
     on_progress: ProgressFn | None,
-    obs_cfg: ObservationConfig,
-) -> _Episodes:
-    """Every segment of ``union`` once, in batches of ``batch_size``, observed with
-    ``obs_cfg``."""
-    episodes = _Episodes(SimConfig(), obs_cfg)
-    if not union:
-        return episodes
+) -> None:
+    """Every segment of ``union`` once, in batches of ``batch_size``, simulated and observed
+    with the configurations of ``episodes``, into ``episodes``."""
     done = 0
-    batches = iter_scene_batches(ds, split, batch_size, union, episodes.cfg, obs_cfg, device)
-    for scene in batches:
+    if not union:
+        return
+    cfg, obs_cfg = episodes.cfg, episodes.obs_cfg
+    for scene in iter_scene_batches(ds, split, batch_size, union, cfg, obs_cfg, device):
         episodes.add(scene, policy)
         done += scene.batch_size
         if on_progress is not None:
             on_progress(done, len(union))
-    return episodes
 
 
 def evaluate(
@@ -313,12 +325,15 @@ def evaluate(
     device: str = "cpu",
     batch_size: int = 256,
     on_progress: ProgressFn | None = None,
+    agents: str = "log",
 ) -> dict[str, Any]:
     """Evaluate the latest checkpoint of ``run`` on the slices ``on`` of ``split`` of ``ds``
-    (default: the run's dataset), write ``RUN/eval.json`` (module docstring) and return it.
+    (default: the run's dataset) with the other agents moving as ``agents`` (``log`` or
+    ``idm``), write ``RUN/`` :func:`eval_file` (module docstring) and return it.
 
     ``on_progress(done_segments, total_segments)`` is called after each batch."""
     run = Path(run)
+    out = eval_file(agents)
     info = read_run(run)
     cfg = run_config(info)
     ds = Path(ds if ds is not None else info["dataset"])
@@ -332,11 +347,10 @@ def evaluate(
     checkpoint = latest_checkpoint(run)
     if checkpoint is None:
         raise FileNotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
+    episodes = _Episodes(SimConfig(agents=agents), cfg.observation)
     with cpu_threads(device):
         policy = load_policy(run, device, checkpoint=checkpoint)
-        episodes = _simulate(
-            ds, split, union, policy, device, batch_size, on_progress, cfg.observation
-        )
+        _simulate(ds, split, union, policy, episodes, device, batch_size, on_progress)
     slices = summarize_slices(
         union, members, episodes.per_segment(episodes.policy), episodes.per_segment(episodes.logged)
     )
@@ -346,6 +360,7 @@ def evaluate(
         "dataset": str(ds),
         "split": split,
         "device": device,
+        "agents": agents,
         "checkpoint_step": int(checkpoint.stem.split("-")[-1]),
         "checkpoint": checkpoint.relative_to(run).as_posix(),
         "algo": cfg.algo,
@@ -360,17 +375,20 @@ def evaluate(
             "log": episodes.log_actions.record(),
         },
     }
-    write_json_atomic(run / EVAL_FILE, result)
-    log.info("evaluated %s on %d %s segments of %s", run, len(union), split, ds)
+    write_json_atomic(run / out, result)
+    log.info("evaluated %s on %d %s segments of %s (agents %s)", run, len(union), split, ds, agents)
     return result
 
 
-def read_eval(run: Path | str) -> dict[str, Any]:
-    """``RUN/eval.json``; FileNotFoundError (``run bcsac evaluate RUN``) when absent."""
-    path = Path(run) / EVAL_FILE
+def read_eval(run: Path | str, agents: str = "log") -> dict[str, Any]:
+    """``RUN/eval.json`` (``RUN/`` :func:`eval_file` of ``agents``); FileNotFoundError (``run
+    bcsac evaluate RUN``) when absent."""
+    name = eval_file(agents)
+    path = Path(run) / name
     if not path.is_file():
+        flag = "" if agents == "log" else f" --agents {agents}"
         raise FileNotFoundError(
-            f"{run} was never evaluated (no {EVAL_FILE}): run bcsac evaluate {run}"
+            f"{run} was never evaluated (no {name}): run bcsac evaluate {run}{flag}"
         )
     data = json.loads(path.read_text())
     if data.get("format") != EVAL_FORMAT or int(data.get("version", 0)) > EVAL_VERSION:
