@@ -14,6 +14,9 @@ shape was reached:
 and the bar imitation has to clear first: BC trained on All fails <= 10 % of the All test slice,
 at fault in <= 5 %, with total progress >= 90 % of the expert's.
 
+With ``--agents log idm`` every run is also evaluated with reactive agents (``bcsac evaluate RUN
+--agents idm``) and the doc gets that table too; the paper's table stays the replayed one.
+
 The evaluation needs >= 1000 test segments, so that rates near 10 % have a 95 % interval of
 about +-2 points: 288 two-minute logs (vehicle-day split, 30 % of the vehicle-days for test)
 gave 858 test segments (10 in Top1), so the default is 340 logs (that split scaled up). The
@@ -23,7 +26,7 @@ segments.
 Usage:
   python experiments/reproduce.py --cache /tmp/repro [--steps 2000] [--seeds 0 1 2]
       [--logs 340] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
-      [--algos bc sac bc-sac] [--append] [--min-test 1000]
+      [--algos bc sac bc-sac] [--append] [--min-test 1000] [--agents log idm]
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ from bcsac.sim.selection import bucket_members, split_segment_ids
 from bcsac.synth import SynthConfig
 from bcsac.synth.corpus import write_corpus
 from bcsac.training.config import TrainConfig
-from bcsac.training.evaluate import evaluate
+from bcsac.training.evaluate import eval_file, evaluate
 from bcsac.training.metrics import read_metrics
 from bcsac.training.report import report
 from bcsac.training.trainer import train
@@ -97,9 +100,10 @@ def check_scale(ds: Path, min_test: int) -> dict[str, int]:
     return {"test": n_test, "top1": n_top1}
 
 
-def run_one(job: tuple[str, str, int, int, str, str]) -> dict[str, Any]:
-    """Train and evaluate one (algo, train_on, seed); a finished run is reused."""
-    algo, train_on, seed, steps, ds, runs = job
+def run_one(job: tuple[str, str, int, int, str, str, tuple[str, ...]]) -> dict[str, Any]:
+    """Train and evaluate one (algo, train_on, seed) with the other agents moving as each mode
+    of ``agents`` (``log``, ``idm``); a finished run and its evaluations are reused."""
+    algo, train_on, seed, steps, ds, runs, agents = job
     torch.set_num_threads(1)
     cfg = TrainConfig(
         algo=algo,
@@ -118,8 +122,9 @@ def run_one(job: tuple[str, str, int, int, str, str]) -> dict[str, Any]:
     if "started" in info and "finished" in info:  # a reused run: the time it took to train
         span = datetime.fromisoformat(info["finished"]) - datetime.fromisoformat(info["started"])
         t_train = max(t_train, span.total_seconds())
-    if not (run / "eval.json").is_file():
-        evaluate(run, device="cpu")
+    for mode in agents:
+        if not (run / eval_file(mode)).is_file():
+            evaluate(run, device="cpu", agents=mode)
     return {"run": str(run), "train_s": t_train, "step": info["step"]}
 
 
@@ -222,6 +227,27 @@ def bc_bar(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
     ]
 
 
+def reactive_section(mode: str, folder: Path) -> list[str]:
+    """Markdown: the table of ``bcsac report --agents mode`` (written to ``folder``) and the
+    imitation bar on it (the paper's numbers are the replayed ones above)."""
+    rep = json.loads((folder / "report.json").read_text())
+    table = (folder / "results.md").read_text().split("\n", 1)[1].strip()
+    lines = [
+        "",
+        f"## The same runs with reactive agents (`bcsac evaluate RUN --agents {mode}`)",
+        "",
+        "The other vehicles replay their log until the log would drive them into the ego, then "
+        "brake behind it along their logged path ([simulator.md](simulator.md), reactive "
+        "agents). The paper's numbers are the replayed ones above; these say how much of the "
+        "failure comes from agents that cannot react.",
+        "",
+        table,
+        "",
+    ]
+    lines += [f"- {'met' if ok else '**not met**'}: {w} ({n})" for w, ok, n in bc_bar(rep)]
+    return lines
+
+
 def write_doc(
     doc: Path,
     args: argparse.Namespace,
@@ -229,7 +255,11 @@ def write_doc(
     rep: dict[str, Any],
     timings: list[dict[str, Any]],
     ds: Path,
+    reactive: dict[str, Path],
 ) -> None:
+    """``doc``: the command, budget, data, machine, the table, the checks, how the runs ended
+    and, for each mode of ``reactive`` (``{"idm": report folder}``), the table again with
+    reactive agents."""
     manifest = json.loads((ds / "manifest.json").read_text())
     splits = {s: v["segments"] for s, v in manifest["splits"].items()}
     checks = bc_bar(rep) + shape(rep)
@@ -275,6 +305,8 @@ def write_doc(
         "",
         *training_end(timings),
     ]
+    for mode, folder in reactive.items():
+        lines += reactive_section(mode, folder)
     if args.append and doc.is_file():  # a further budget: one more section of the same doc
         body = "\n".join(lines).replace("\n## ", "\n### ").split("\n", 1)[1]
         title = f"## Another budget: {args.steps} updates, seeds {' '.join(map(str, args.seeds))}"
@@ -304,6 +336,14 @@ def main() -> None:
     ap.add_argument("--doc", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--train-on", nargs="+", default=list(TRAIN_ON), choices=TRAIN_ON)
     ap.add_argument(
+        "--agents",
+        nargs="+",
+        default=["log"],
+        choices=("log", "idm"),
+        help="evaluate every run with the other agents replaying their log (log, the paper's "
+        "table) and / or reactive (idm: a second table)",
+    )
+    ap.add_argument(
         "--append",
         action="store_true",
         help="add this budget's results as a section of --doc instead of replacing it",
@@ -314,7 +354,7 @@ def main() -> None:
     print("evaluation scale:", check_scale(ds, args.min_test))
     runs = args.cache / f"runs-{args.steps}"
     jobs = [
-        (a, t, s, args.steps, str(ds), str(runs))
+        (a, t, s, args.steps, str(ds), str(runs), tuple(dict.fromkeys(["log", *args.agents])))
         for t in args.train_on
         for a in args.algos
         for s in args.seeds
@@ -325,7 +365,12 @@ def main() -> None:
         print(f"{t['run']}: {t['step']} updates, {t['train_s']:.0f} s")
     rep_dir = args.cache / f"report-{args.steps}"
     rep = report([Path(t["run"]) for t in timings], rep_dir)
-    write_doc(args.doc, args, rep_dir, rep, timings, ds)
+    reactive = {
+        mode: args.cache / f"report-{args.steps}-{mode}" for mode in args.agents if mode != "log"
+    }
+    for mode, folder in reactive.items():
+        report([Path(t["run"]) for t in timings], folder, agents=mode)
+    write_doc(args.doc, args, rep_dir, rep, timings, ds, reactive)
     print((rep_dir / "results.md").read_text())
     for what, ok, nums in bc_bar(rep) + shape(rep):
         print(f"{'met' if ok else 'NOT MET'}: {what} ({nums})")

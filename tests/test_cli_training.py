@@ -155,7 +155,18 @@ def test_evaluate_with_reactive_agents_keeps_the_log_evaluation(
     assert data["slices"]["all"]["log"] == json.loads(first)["slices"]["all"]["log"]
     shown = runner.invoke(app, [*args[:-1], "--agents", "idm"], terminal_width=200)
     assert shown.exit_code == 0 and "agents idm" in shown.stdout
-    report = runner.invoke(app, ["report", str(run), "--out", str(tmp_path / "rep")])
+    report = runner.invoke(app, ["report", str(run), "--out", str(tmp_path / "rep"), "--json"])
     assert report.exit_code == 0, report.output
+    marked = json.loads((run / "eval-idm.json").read_text())
+    marked["slices"]["all"]["policy"]["failure_pct"] = 42.0  # tells the two files apart
+    (run / "eval-idm.json").write_text(json.dumps(marked))
+    rep_idm = ["report", str(run), "--out", str(tmp_path / "rep-idm"), "--agents", "idm"]
+    reactive_report = runner.invoke(app, [*rep_idm, "--json"])
+    assert reactive_report.exit_code == 0, reactive_report.output
+    log_rep, idm_rep = (json.loads(r.stdout) for r in (report, reactive_report))
+    assert (log_rep["agents"], idm_rep["agents"]) == ("log", "idm")
+    fail_log = json.loads(first)["slices"]["all"]["policy"]["failure_pct"]
+    assert log_rep["rows"][0]["failure_pct"]["all"]["mean"] == pytest.approx(fail_log)
+    assert idm_rep["rows"][0]["failure_pct"]["all"]["mean"] == 42.0
     bad = runner.invoke(app, [*args, "--agents", "nope"])
     assert bad.exit_code == 2 and "unknown agents mode 'nope'" in bad.output

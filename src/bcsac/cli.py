@@ -1066,6 +1066,14 @@ def report_cmd(
     out: Annotated[Path, typer.Option("--out", help="Folder for results.md and the plots.")] = (
         Path("report")
     ),
+    agents: Annotated[
+        str,
+        typer.Option(
+            "--agents",
+            help="Which evaluation to read: log (eval.json, the paper's replayed agents) or idm "
+            "(eval-idm.json, from bcsac evaluate RUN --agents idm).",
+        ),
+    ] = "log",
     as_json: JsonOpt = False,
 ) -> None:
     """The paper's table from evaluated runs: methods x training bucket x test slice.
@@ -1074,11 +1082,12 @@ def report_cmd(
     OUT/actions.png (policies' actions against the logs') and OUT/report.json.
 
     Example:  bcsac report runs/* --out report/
+              bcsac report runs/* --agents idm --out report-idm/   (reactive agents)
     """
     from bcsac.training.report import report
 
     try:
-        result = report(runs, out)
+        result = report(runs, out, agents)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise _fail(str(exc)) from exc
     if as_json:

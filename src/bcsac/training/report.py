@@ -88,10 +88,13 @@ def _order(key: tuple[str, str]) -> tuple[int, int, str, str]:
     return (*rank, train_on, algo)
 
 
-def group_runs(runs: list[Path]) -> dict[tuple[str, str], list[dict[str, Any]]]:
-    """``{(algo, train_on): [{"run", "seed", "eval"}]}`` in table order, seeds ascending.
+def group_runs(
+    runs: list[Path], agents: str = "log"
+) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """``{(algo, train_on): [{"run", "seed", "eval"}]}`` in table order, seeds ascending, with
+    each run's evaluation against ``agents`` (``log``: ``eval.json``; ``idm``: ``eval-idm.json``).
 
-    FileNotFoundError for a run without ``run.json`` or ``eval.json``; ValueError for a run
+    FileNotFoundError for a run without ``run.json`` or that evaluation; ValueError for a run
     given twice."""
     if len(set(map(str, runs))) != len(runs):
         raise ValueError("a run is listed twice")
@@ -99,7 +102,7 @@ def group_runs(runs: list[Path]) -> dict[tuple[str, str], list[dict[str, Any]]]:
     for run in runs:
         cfg = run_config(read_run(run))
         groups.setdefault((cfg.algo, cfg.train_on), []).append(
-            {"run": str(run), "seed": cfg.seed, "eval": read_eval(run)}
+            {"run": str(run), "seed": cfg.seed, "eval": read_eval(run, agents)}
         )
     for key, members in groups.items():
         members.sort(key=lambda m: (m["seed"], m["run"]))
@@ -330,12 +333,13 @@ def actions_figure(rows: list[dict[str, Any]], edges: dict[str, list[float]]) ->
     return fig
 
 
-def report(runs: list[Path], out: Path) -> dict[str, Any]:
+def report(runs: list[Path], out: Path, agents: str = "log") -> dict[str, Any]:
     """Group evaluated ``runs`` by (algo, train_on), write ``OUT/`` (module docstring) and return
-    the report (``{"rows": [...], ...}``, as in ``report.json``)."""
+    the report (``{"rows": [...], ...}``, as in ``report.json``), from the evaluations with the
+    other agents moving as ``agents`` (``log``, the paper's, or ``idm``: reactive)."""
     if not runs:
         raise ValueError("report needs at least one evaluated run")
-    groups = group_runs([Path(r) for r in runs])
+    groups = group_runs([Path(r) for r in runs], agents)
     rows = [row_stats(k, m) for k, m in groups.items()]
     first = next(iter(groups.values()))[0]["eval"]
     edges = first["actions"]["bins"]
@@ -348,6 +352,7 @@ def report(runs: list[Path], out: Path) -> dict[str, Any]:
         "version": REPORT_VERSION,
         "slices": list(SLICES),
         "runs": [str(r) for r in runs],
+        "agents": agents,
         "action_bins": edges,
         "rows": rows,
     }
