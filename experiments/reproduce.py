@@ -19,13 +19,14 @@ With ``--agents log idm`` every run is also evaluated with reactive agents (``bc
 
 The evaluation needs >= 1000 test segments, so that rates near 10 % have a 95 % interval of
 about +-2 points: 288 two-minute logs (vehicle-day split, 30 % of the vehicle-days for test)
-gave 858 test segments (10 in Top1), so the default is 340 logs (that split scaled up). The
+gave 858 test segments (10 in Top1) and 340 logs 990 (the vehicle-days fall into the split at
+random), so the default is 380 logs. The
 script stops when the test split is smaller than ``--min-test`` or Top1 holds fewer than 10 test
 segments.
 
 Usage:
   python experiments/reproduce.py --cache /tmp/repro [--steps 2000] [--seeds 0 1 2]
-      [--logs 340] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
+      [--logs 380] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
       [--algos bc sac bc-sac] [--append] [--min-test 1000] [--agents log idm]
 """
 
@@ -324,7 +325,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, required=True)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--logs", type=int, default=340)
+    ap.add_argument("--logs", type=int, default=380)
     ap.add_argument(
         "--min-test",
         type=int,
