@@ -351,7 +351,9 @@ def main() -> None:
     )
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
+    t_build = time.perf_counter()
     ds = make_dataset(args.cache, args.logs)
+    print(f"dataset {ds}: {time.perf_counter() - t_build:.0f} s (0 when reused from --cache)")
     print("evaluation scale:", check_scale(ds, args.min_test))
     runs = args.cache / f"runs-{args.steps}"
     jobs = [
