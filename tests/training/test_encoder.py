@@ -11,7 +11,7 @@ from bcsac.config import from_mapping
 from bcsac.sim.config import ObservationConfig
 from bcsac.sim.observations import Observation, observation_shapes
 from bcsac.training.config import EncoderConfig, NetworkConfig
-from bcsac.training.encoder import ObservationEncoder
+from bcsac.training.encoder import Attention, ObservationEncoder
 
 OBS_CFG = ObservationConfig(num_agents=4, num_road_points=6, num_lights=2, num_route_points=3)
 ENC_CFG = EncoderConfig(d_model=16, num_latents=4, num_heads=2)
@@ -104,3 +104,35 @@ def test_eval_mode_and_inference_mode_compute_the_same(encoder: ObservationEncod
     with torch.inference_mode():
         eval_out = encoder(obs)
     torch.testing.assert_close(eval_out, train_out.detach(), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(("d_model", "num_heads"), [(16, 2), (16, 1), (32, 4)])
+def test_attention_is_torch_multihead_attention(d_model: int, num_heads: int) -> None:
+    """Same parameters, same function: cross-attention (the folded key/value path) with a
+    padding mask, and self-attention; checkpoints of one load into the other."""
+    torch.manual_seed(0)
+    reference = torch.nn.MultiheadAttention(d_model, num_heads, batch_first=True)
+    torch.manual_seed(0)
+    ours = Attention(d_model, num_heads)
+    for name, value in reference.state_dict().items():  # the same seeded initialisation
+        torch.testing.assert_close(ours.state_dict()[name], value, rtol=0, atol=0)
+    with torch.no_grad():  # biases non-zero, so the folding of b_k and b_v is exercised
+        ours.in_proj_bias.normal_()
+        ours.out_proj.bias.normal_()
+    reference.load_state_dict(ours.state_dict())
+    gen = torch.Generator().manual_seed(1)
+    x, context = (
+        torch.randn(3, 5, d_model, generator=gen),
+        torch.randn(3, 9, d_model, generator=gen),
+    )
+    ignore = torch.rand(3, 9, generator=gen) < 0.5
+    ignore[:, 4] = False
+    expected = reference(x, context, context, key_padding_mask=ignore, need_weights=False)[0]
+    torch.testing.assert_close(ours(x, context, ignore), expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ours(x), reference(x, x, x, need_weights=False)[0])
+    context.requires_grad_(True)
+    ours(x, context, ignore).square().sum().backward()
+    grad = context.grad
+    context.grad = None
+    reference(x, context, context, key_padding_mask=ignore)[0].square().sum().backward()
+    torch.testing.assert_close(grad, context.grad, rtol=1e-4, atol=1e-5)

@@ -20,8 +20,7 @@ from bcsac.training.losses import (
     bc_loss,
     critic_loss,
     imitation_loss,
-    sac_actor_step_loss,
-    sac_critic_step_loss,
+    sac_step_losses,
     soft_q_target,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
@@ -174,32 +173,39 @@ def _grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
     return [p.grad for p in module.parameters()]
 
 
-def test_critic_step_trains_only_the_critic(nets: tuple[Actor, TwinCritic, TwinCritic]) -> None:
+def test_sac_step_losses_spelled_out(nets: tuple[Actor, TwinCritic, TwinCritic]) -> None:
     actor, critic, target = nets
     batch = _batch()
-    loss, y = sac_critic_step_loss(
-        actor, critic, target, batch, 0.1, 0.92, torch.Generator().manual_seed(3)
-    )
-    with torch.no_grad():  # the same computation spelled out
-        a2, logp2 = actor.sample(batch.next_obs, torch.Generator().manual_seed(3))
+    out = sac_step_losses(actor, critic, target, batch, 0.1, 0.92, torch.Generator().manual_seed(3))
+    with torch.no_grad():  # the same computation spelled out, on the same parameters
+        gen = torch.Generator().manual_seed(3)
+        a2, logp2 = actor.sample(batch.next_obs, gen)
         nq1, nq2 = target(batch.next_obs, a2)
         y_ref = batch.reward + 0.92 * (~batch.terminal) * (torch.minimum(nq1, nq2) - 0.1 * logp2)
         q1, q2 = critic(batch.obs, batch.action)
         ref = ((q1 - y_ref) ** 2).mean() + ((q2 - y_ref) ** 2).mean()
-    torch.testing.assert_close(y, y_ref)
-    torch.testing.assert_close(loss, ref)
-    loss.backward()
+        action, logp = actor.sample(batch.obs, gen)  # the generator's next draw
+        pq1, pq2 = critic(batch.obs, action)
+        actor_ref = (0.1 * logp - torch.minimum(pq1, pq2)).mean()
+    torch.testing.assert_close(out.target, y_ref)
+    torch.testing.assert_close(out.critic_loss, ref)
+    torch.testing.assert_close(out.actor_loss, actor_ref)
+    torch.testing.assert_close(out.log_prob, logp)
+    assert not out.log_prob.requires_grad and not out.target.requires_grad
+
+
+def test_each_sac_loss_trains_only_its_network(nets: tuple[Actor, TwinCritic, TwinCritic]) -> None:
+    actor, critic, target = nets
+    out = sac_step_losses(actor, critic, target, _batch(), 0.1, 0.92)
+    out.critic_loss.backward(retain_graph=True)
     assert all(g is None for g in _grads(actor) + _grads(target))
     assert all(g is not None for g in _grads(critic))
-
-
-def test_actor_step_trains_only_the_actor(nets: tuple[Actor, TwinCritic, TwinCritic]) -> None:
-    actor, critic, _ = nets
-    loss, log_prob = sac_actor_step_loss(actor, critic, _batch(), 0.1)
-    assert loss.shape == () and log_prob.shape == (8,) and not log_prob.requires_grad
-    loss.backward()
-    assert all(g is None for g in _grads(critic))
+    critic_grads = [g.clone() for g in _grads(critic) if g is not None]
+    out.actor_loss.backward()
     assert all(g is not None for g in _grads(actor))
+    assert all(g is None for g in _grads(target))  # and the critic's are unchanged:
+    for before, after in zip(critic_grads, _grads(critic), strict=True):
+        assert after is not None and torch.equal(before, after)
 
 
 def test_actor_heads(nets: tuple[Actor, TwinCritic, TwinCritic]) -> None:

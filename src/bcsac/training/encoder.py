@@ -12,6 +12,7 @@ do not influence it at all.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
 from bcsac.sim.config import ObservationConfig
@@ -26,7 +27,7 @@ from bcsac.sim.observations import (
 )
 from bcsac.training.config import EncoderConfig
 
-__all__ = ["ObservationEncoder", "TOKEN_FEATURES"]
+__all__ = ["Attention", "ObservationEncoder", "TOKEN_FEATURES"]
 
 TOKEN_FEATURES = {
     "ego": EGO_FEATURES,
@@ -45,6 +46,69 @@ def _mlp(d_in: int, d_hidden: int, d_out: int, dropout: float) -> nn.Sequential:
     )
 
 
+class Attention(nn.Module):
+    """Multi-head attention with the parameters of :class:`torch.nn.MultiheadAttention`.
+
+    Names, shapes and seeded initialisation are those of ``nn.MultiheadAttention(d, heads,
+    batch_first=True)`` (one packed ``in_proj_weight``), so checkpoints of either load into the
+    other and both compute the same function. Two paths (shapes: B scenes, N queries, M context
+    rows, h heads of width e = d / h):
+
+    - **self-attention** (no context): one packed projection and
+      :func:`torch.nn.functional.scaled_dot_product_attention`;
+    - **cross-attention** over M >> N context rows c: the key and value projections are folded
+      into the queries instead of being applied to every row. With q_h = W_q,h x + b_q,h the
+      score is q_h . (W_k,h c + b_k,h) = (W_k,h^T q_h) . c + (a constant over the rows, which
+      the softmax cancels), and as the weights p sum to 1, sum_m p_m (W_v,h c_m + b_v,h) =
+      W_v,h (sum_m p_m c_m) + b_v,h. So no (M, d) key or value tensor is formed: the
+      projection work per row (2 d^2 multiply-adds) becomes 2 h N d, the same function with
+      far fewer operations at the encoder's sizes (``benchmarks/learner.py``).
+    """
+
+    def __init__(self, d_model: int, num_heads: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.num_heads, self.dropout = num_heads, dropout
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * d_model))
+        self.out_proj = nn.Linear(d_model, d_model)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor | None = None,
+        ignore: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(B, N, d) queries, (B, M, d) context (None: self-attention over ``x``) and (B, M)
+        bool ``ignore`` (True = masked out; at least one row per scene kept) -> (B, N, d)."""
+        if context is None:
+            q, k, v = F.linear(x, self.in_proj_weight, self.in_proj_bias).chunk(3, dim=-1)
+            q, k, v = (t.unflatten(-1, (self.num_heads, -1)).transpose(1, 2) for t in (q, k, v))
+            p = self.dropout if self.training else 0.0
+            mixed = F.scaled_dot_product_attention(q, k, v, dropout_p=p).transpose(1, 2)
+            return self.out_proj(mixed.flatten(2))
+        return self.out_proj(self._cross(x, context, ignore))
+
+    def _cross(
+        self, x: torch.Tensor, context: torch.Tensor, ignore: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The folded cross-attention (class docstring) before the output projection."""
+        (batch, n, d), h = x.shape, self.num_heads
+        w_q, w_k, w_v = self.in_proj_weight.view(3, h, d // h, d).unbind(0)  # (h, e, d) each
+        b_q, b_v = self.in_proj_bias[:d], self.in_proj_bias[2 * d :]
+        q = F.linear(x, w_q.flatten(0, 1), b_q).view(batch * n, h, -1).transpose(0, 1)
+        q_rows = (q @ w_k) * (d // h) ** -0.5  # (h, B N, d): queries in the context's space
+        q_rows = q_rows.view(h, batch, n, d).transpose(0, 1).reshape(batch, h * n, d)
+        scores = q_rows @ context.transpose(1, 2)  # (B, h N, M)
+        if ignore is not None:
+            scores = scores.masked_fill(ignore[:, None, :], float("-inf"))
+        weights = F.dropout(scores.softmax(dim=-1), self.dropout, self.training)
+        mixed = (weights @ context).view(batch, h, n, d).transpose(0, 1).flatten(1, 2)
+        out = mixed @ w_v.transpose(1, 2)  # (h, B N, e)
+        return out.transpose(0, 1).reshape(batch, n, d) + b_v
+
+
 class _Block(nn.Module):
     """Pre-norm residual attention + MLP: x <- x + attn(ln(x), ln(ctx)); x <- x + mlp(ln(x))."""
 
@@ -53,7 +117,7 @@ class _Block(nn.Module):
         d = cfg.d_model
         self.norm_q = nn.LayerNorm(d)
         self.norm_kv = nn.LayerNorm(d) if cross else None
-        self.attn = nn.MultiheadAttention(d, cfg.num_heads, dropout=cfg.dropout, batch_first=True)
+        self.attn = Attention(d, cfg.num_heads, cfg.dropout)
         self.norm_mlp = nn.LayerNorm(d)
         self.mlp = _mlp(d, cfg.mlp_ratio * d, d, cfg.dropout)
 
@@ -65,9 +129,10 @@ class _Block(nn.Module):
     ) -> torch.Tensor:
         """(B, N, d) queries, (B, M, d) context (None: self-attention), (B, M) True = ignored."""
         q = self.norm_q(x)
-        kv = q if context is None or self.norm_kv is None else self.norm_kv(context)
-        attended, _ = self.attn(q, kv, kv, key_padding_mask=ignore, need_weights=False)
-        x = x + attended
+        if context is None or self.norm_kv is None:
+            x = x + self.attn(q)
+        else:
+            x = x + self.attn(q, self.norm_kv(context), ignore)
         return x + self.mlp(self.norm_mlp(x))
 
 

@@ -1,8 +1,10 @@
 """The learner: gradient updates of BC-SAC, SAC and BC (Lu et al. 2022; docs/training.md).
 
-- **RL update** (bc-sac, sac), on a batch of the rollout replay: the twin critic on the soft
-  Bellman target (target critic, -alpha log pi), then the actor on E[alpha log pi - min Q], then
-  the entropy temperature (when tuned), then the Polyak step of the target critic.
+- **RL update** (bc-sac, sac), on a batch of the rollout replay: the twin critic's loss on the
+  soft Bellman target (target critic, -alpha log pi) and the actor's on E[alpha log pi - min Q],
+  both at the current parameters (:func:`~bcsac.training.losses.sac_step_losses`), one backward
+  pass and both steps; then the entropy temperature (when tuned), then the Polyak step of the
+  target critic.
 - **Imitation update** (bc-sac), on a batch of the demo replay: the actor on
   -lambda E_D[log pi(a|s)], with its own optimiser and learning rate (``il_lr``). One imitation
   update follows every ``il_every`` RL updates (the paper's 8), so the two alternate
@@ -17,6 +19,7 @@ comes next. Everything is seeded from ``TrainConfig.seed``.
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterable
 from typing import Any
 
 import torch
@@ -28,8 +31,7 @@ from bcsac.training.losses import (
     alpha_loss,
     bc_loss,
     imitation_loss,
-    sac_actor_step_loss,
-    sac_critic_step_loss,
+    sac_step_losses,
 )
 from bcsac.training.networks import Actor, BCNet, TwinCritic, polyak_update
 from bcsac.training.transitions import Transitions, drop_history
@@ -37,6 +39,12 @@ from bcsac.training.transitions import Transitions, drop_history
 __all__ = ["Learner", "UPDATE_KINDS"]
 
 UPDATE_KINDS = ("rl", "il", "bc")
+
+
+def _adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (one pass over all parameters: about 5x faster than the
+    per-parameter loop at these network sizes on a CPU, the same update)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def _step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
@@ -63,7 +71,7 @@ class Learner:
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
         if cfg.algo == "bc":
             self.policy: Actor | BCNet = BCNet(self.obs_cfg, cfg.network).to(self.device)
-            self.optimizers = {"bc": torch.optim.Adam(self.policy.parameters(), lr=cfg.bc_lr)}
+            self.optimizers = {"bc": _adam(self.policy.parameters(), cfg.bc_lr)}
             return
         self.policy = self.actor = Actor(self.obs_cfg, cfg.network).to(self.device)
         self.critic = TwinCritic(self.obs_cfg, cfg.network).to(self.device)
@@ -71,10 +79,10 @@ class Learner:
         self.log_alpha = torch.tensor(float(cfg.alpha), device=self.device).log()
         self.log_alpha.requires_grad_(cfg.auto_alpha)
         self.optimizers = {
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr),
-            "critic": torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr),
-            "il": torch.optim.Adam(self.actor.parameters(), lr=cfg.il_lr),
-            "alpha": torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr),
+            "actor": _adam(self.actor.parameters(), cfg.actor_lr),
+            "critic": _adam(self.critic.parameters(), cfg.critic_lr),
+            "il": _adam(self.actor.parameters(), cfg.il_lr),
+            "alpha": _adam([self.log_alpha], cfg.alpha_lr),
         }
 
     @property
@@ -94,7 +102,7 @@ class Learner:
         """One SAC update on a rollout batch -> losses and statistics."""
         batch = batch.to(self.device)
         alpha = self.log_alpha.detach().exp()
-        critic_loss, y = sac_critic_step_loss(
+        losses = sac_step_losses(
             self.actor,
             self.critic,
             self.target_critic,
@@ -103,20 +111,21 @@ class Learner:
             self.cfg.discount,
             self.generator,
         )
-        _step(self.optimizers["critic"], critic_loss)
-        actor_loss, log_prob = sac_actor_step_loss(
-            self.actor, self.critic, batch, alpha, self.generator
-        )
-        _step(self.optimizers["actor"], actor_loss)
+        critic_opt, actor_opt = self.optimizers["critic"], self.optimizers["actor"]
+        critic_opt.zero_grad(set_to_none=True)
+        actor_opt.zero_grad(set_to_none=True)
+        (losses.critic_loss + losses.actor_loss).backward()  # disjoint parameters
+        critic_opt.step()
+        actor_opt.step()
         out = {
-            "critic_loss": critic_loss.item(),
-            "actor_loss": actor_loss.item(),
-            "q_target_mean": float(y.mean()),
-            "entropy": float(-log_prob.mean()),
+            "critic_loss": losses.critic_loss.item(),
+            "actor_loss": losses.actor_loss.item(),
+            "q_target_mean": float(losses.target.mean()),
+            "entropy": float(-losses.log_prob.mean()),
             "alpha": float(alpha),
         }
         if self.cfg.auto_alpha:
-            loss = alpha_loss(self.log_alpha, log_prob, self.cfg.target_entropy)
+            loss = alpha_loss(self.log_alpha, losses.log_prob, self.cfg.target_entropy)
             _step(self.optimizers["alpha"], loss)
             out["alpha_loss"] = loss.item()
         polyak_update(self.target_critic, self.critic, self.cfg.tau)

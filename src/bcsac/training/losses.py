@@ -13,11 +13,10 @@ demonstrations); the critic regresses both heads on the soft Bellman target of t
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from torch.func import functional_call
 
 from bcsac.sim.observations import Observation
 
@@ -32,8 +31,8 @@ __all__ = [
     "bc_loss",
     "critic_loss",
     "imitation_loss",
-    "sac_actor_step_loss",
-    "sac_critic_step_loss",
+    "SacLosses",
+    "sac_step_losses",
     "soft_q_target",
     "tanh_gaussian_log_prob",
     "tanh_gaussian_sample",
@@ -68,6 +67,19 @@ class TransitionBatch(Protocol):
     def terminal(self) -> torch.Tensor:
         """(N,) bool: s' ends the episode (no bootstrapping)."""
         ...
+
+
+class SacLosses(NamedTuple):
+    """What :func:`sac_step_losses` returns."""
+
+    critic_loss: torch.Tensor
+    """0-d: mean((q1 - y)^2) + mean((q2 - y)^2)."""
+    actor_loss: torch.Tensor
+    """0-d: mean(alpha log pi(a|s) - min(q1, q2)(s, a)), a ~ pi(.|s)."""
+    target: torch.Tensor
+    """(N,) soft Bellman target y (detached)."""
+    log_prob: torch.Tensor
+    """(N,) log pi(a|s) of the sampled actions (detached, for :func:`alpha_loss`)."""
 
 
 def _log_prob_pre_tanh(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -146,7 +158,7 @@ def bc_loss(logits: torch.Tensor, target_index: torch.Tensor) -> torch.Tensor:
     return F.cross_entropy(logits, target_index)
 
 
-def sac_critic_step_loss(
+def sac_step_losses(
     actor: Actor,
     critic: TwinCritic,
     target_critic: TwinCritic,
@@ -154,10 +166,18 @@ def sac_critic_step_loss(
     alpha: float | torch.Tensor,
     discount: float,
     generator: torch.Generator | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The critic loss of one batch and its (N,) soft target y (detached, for logging).
+) -> SacLosses:
+    """The critic and actor losses of one SAC update, both at the current parameters.
 
-    a' ~ pi(.|s') and the target critic run without gradients; only ``critic`` gets gradients.
+    - critic: a' ~ pi(.|s') and the target critic run without gradients to give the soft target
+      y; both heads regress Q(s, a) on it (gradients reach only ``critic``);
+    - actor: a ~ pi(.|s), reparameterised, against min Q(s, a) of the same critic (gradients
+      reach only ``actor``: the critic's heads are read frozen, on its embedding of s detached).
+
+    The critic's encoder runs once on s for both, so the two losses are computed at the same
+    parameters before either step, as Acme's SAC learner does (rather than the actor seeing the
+    critic after its step); ``(critic_loss + actor_loss).backward()`` then fills both networks'
+    gradients in one pass.
     """
     with torch.no_grad():
         next_action, next_log_prob = actor.sample(batch.next_obs, generator)
@@ -165,21 +185,10 @@ def sac_critic_step_loss(
         y = soft_q_target(
             batch.reward, batch.terminal, next_q1, next_q2, next_log_prob, alpha, discount
         )
-    q1, q2 = critic(batch.obs, batch.action)
-    return critic_loss(q1, q2, y), y
-
-
-def sac_actor_step_loss(
-    actor: Actor,
-    critic: TwinCritic,
-    batch: TransitionBatch,
-    alpha: float | torch.Tensor,
-    generator: torch.Generator | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The actor loss of one batch (a ~ pi(.|s), reparameterised) and the (N,) log pi(a|s),
-    detached (for :func:`alpha_loss`). The critic's parameters get no gradient (they are read
-    detached), so the critic's optimiser state is untouched."""
+    embedding = critic.encoder(batch.obs)
+    q1, q2 = critic.q_values(embedding, batch.action)
     action, log_prob = actor.sample(batch.obs, generator)
-    frozen = {name: p.detach() for name, p in critic.named_parameters()}
-    q1, q2 = functional_call(critic, frozen, (batch.obs, action))
-    return actor_loss(log_prob, q1, q2, alpha), log_prob.detach()
+    pi_q1, pi_q2 = critic.q_values(embedding.detach(), action, frozen=True)
+    return SacLosses(
+        critic_loss(q1, q2, y), actor_loss(log_prob, pi_q1, pi_q2, alpha), y, log_prob.detach()
+    )

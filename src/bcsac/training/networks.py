@@ -12,6 +12,7 @@ from the simulator's (steer_rad, accel_mps2)). Shapes: B observations.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
 from bcsac.sim.config import ObservationConfig
@@ -90,8 +91,28 @@ class TwinCritic(nn.Module):
         self, obs: Observation, unit_action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 2) unit actions -> (B,) q1 and (B,) q2."""
-        x = torch.cat([self.encoder(obs), unit_action.to(obs.ego.dtype)], dim=-1)
-        return self.q1(x)[:, 0], self.q2(x)[:, 0]
+        return self.q_values(self.encoder(obs), unit_action)
+
+    def q_values(
+        self, embedding: torch.Tensor, unit_action: torch.Tensor, frozen: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) q1 and (B,) q2 of the heads on a (B, d) encoder ``embedding`` and (B, 2) unit
+        actions. ``frozen``: the heads' parameters are read detached, so gradients reach only the
+        inputs (the actor's step through Q(s, pi(s)) leaves the critic alone)."""
+        x = torch.cat([embedding, unit_action.to(embedding.dtype)], dim=-1)
+        if not frozen:
+            return self.q1(x)[:, 0], self.q2(x)[:, 0]
+        return _frozen_mlp(self.q1, x)[:, 0], _frozen_mlp(self.q2, x)[:, 0]
+
+
+def _frozen_mlp(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` for an :func:`mlp`, its Linear parameters read detached."""
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            x = F.linear(x, layer.weight.detach(), layer.bias.detach())
+        else:
+            x = layer(x)
+    return x
 
 
 class BCNet(nn.Module):
