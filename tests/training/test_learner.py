@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 
+import pytest
 import torch
 
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
@@ -39,7 +40,7 @@ def test_one_imitation_update_after_every_eight_rl_updates() -> None:
         kinds.append(kind)
         lr.update(kind, batch(4, i))
     assert kinds[:18] == ["rl"] * 8 + ["il"] + ["rl"] * 8 + ["il"]
-    assert lr.counts == {"rl": 80, "il": 10, "bc": 0}
+    assert lr.counts == {"rl": 80, "il": 10, "bc": 0, "pretrain": 0}
     assert all(k == "il" for i, k in enumerate(kinds) if i % 9 == 8)
 
 
@@ -48,8 +49,8 @@ def test_sac_never_imitates_and_bc_only_clones() -> None:
     for i in range(10):
         sac.update(sac.next_kind(), batch(4, i))
         bc.update(bc.next_kind(), batch(4, i))
-    assert sac.counts == {"rl": 10, "il": 0, "bc": 0}
-    assert bc.counts == {"rl": 0, "il": 0, "bc": 10}
+    assert sac.counts == {"rl": 10, "il": 0, "bc": 0, "pretrain": 0}
+    assert bc.counts == {"rl": 0, "il": 0, "bc": 10, "pretrain": 0}
 
 
 def test_updates_change_what_they_should() -> None:
@@ -73,6 +74,39 @@ def test_updates_change_what_they_should() -> None:
     critic1 = [p.clone() for p in lr.critic.parameters()]
     lr.il_update(batch(8, 1))
     assert all(torch.equal(a, b) for a, b in zip(critic1, lr.critic.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(actor0, lr.actor.parameters(), strict=True))
+
+
+def test_pretraining_comes_first_and_raises_the_demo_log_likelihood() -> None:
+    lr = learner("bc-sac", pretrain_steps=30, pretrain_lr=1e-2)
+    demo = batch(16, 5)
+    before = float(lr.actor.log_prob(demo.obs, demo.action).mean().detach())
+    kinds = []
+    for i in range(48):
+        kinds.append(lr.next_kind())
+        lr.update(kinds[-1], demo if kinds[-1] == "pretrain" else batch(4, i))
+    assert kinds == ["pretrain"] * 30 + ["rl"] * 8 + ["il"] + ["rl"] * 8 + ["il"]
+    assert lr.counts == {"rl": 16, "il": 2, "bc": 0, "pretrain": 30}
+    lr2 = learner("bc-sac", pretrain_steps=30, pretrain_lr=1e-2)
+    for _ in range(30):
+        lr2.pretrain_update(demo)
+    assert float(lr2.actor.log_prob(demo.obs, demo.action).mean().detach()) > before + 0.5
+    with pytest.raises(ValueError, match="bc-sac option"):
+        TrainConfig(algo="sac", pretrain_steps=10)
+
+
+def test_critic_warmup_leaves_the_actor_and_temperature_alone() -> None:
+    lr = learner("bc-sac", critic_warmup_steps=2)
+    actor0 = [p.clone() for p in lr.actor.parameters()]
+    critic0 = [p.clone() for p in lr.critic.parameters()]
+    alpha0 = float(lr.log_alpha.detach())
+    for i in range(2):
+        out = lr.rl_update(batch(8, i))
+    assert "alpha_loss" not in out and float(lr.log_alpha.detach()) == alpha0
+    assert all(torch.equal(a, b) for a, b in zip(actor0, lr.actor.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(critic0, lr.critic.parameters(), strict=True))
+    lr.rl_update(batch(8, 2))  # the warm-up is over
+    assert float(lr.log_alpha.detach()) != alpha0
     assert any(not torch.equal(a, b) for a, b in zip(actor0, lr.actor.parameters(), strict=True))
 
 

@@ -22,7 +22,7 @@ from bcsac.training.checkpoint import latest_checkpoint, load_checkpoint, load_p
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
 from bcsac.training.demos import DemoWorker, demo_transitions
 from bcsac.training.metrics import read_metrics
-from bcsac.training.trainer import _fill_demos, train, training_segments
+from bcsac.training.trainer import _fill_demos, _Loop, train, training_segments
 
 TINY_NET = NetworkConfig(
     hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2, num_heads=1)
@@ -84,6 +84,20 @@ def test_schedule_and_sample_to_insert_ratio_are_counted(sim_ds: Path, tmp_path:
     ratio = final["samples"] / (final["inserts"] - cfg.min_replay)
     assert ratio == pytest.approx(8.0, rel=0.05)
     assert final["samples"] == 240 * cfg.batch_size
+
+
+def test_pretraining_runs_before_any_rollout(sim_ds: Path, tmp_path: Path) -> None:
+    cfg = replace(SMOKE, pretrain_steps=18, steps=36, log_every=18, checkpoint_every=36)
+    info = train(sim_ds, cfg, tmp_path / "run")
+    assert info["counts"]["pretrain"] == 18 and info["counts"]["rl"] == 16
+    first, last = read_metrics(tmp_path / "run")
+    assert first["pretrain_loss"] is not None and first["env_steps"] == 0  # nothing collected
+    assert last["env_steps"] > 0 and last["critic_loss"] is not None
+    for pretrain, dispatched in ((18, False), (0, True)):  # the first round waits for the actor
+        loop = _Loop(tmp_path / "loop", sim_ds, replace(cfg, pretrain_steps=pretrain), "cpu")
+        loop.start_workers()
+        assert loop.pool is not None and loop.pool.in_flight == dispatched
+        loop.close()
 
 
 def test_demo_replay_passes_and_perturbation(sim_ds: Path) -> None:

@@ -124,6 +124,18 @@ class TrainConfig:
     """Polyak rate of the target critic: target <- (1 - tau) target + tau critic, per RL update."""
     il_every: int = 8
     """bc-sac: one imitation update after every this many RL updates."""
+    pretrain_steps: int = 0
+    """bc-sac: imitation updates of the actor alone before any RL update (an option the paper
+    does not use; 0 keeps its schedule). Each maximises the actor's log-likelihood of a demo
+    batch of ``bc_batch_size`` with its own Adam at ``pretrain_lr`` (the BC baseline's batch and
+    rate, on the actor's tanh-Gaussian); they count towards ``steps``. No rollouts are collected
+    before they are done, so the rollout replay starts with the pretrained actor's driving."""
+    pretrain_lr: float = 1e-4
+    """Learning rate of the pretraining updates (``pretrain_steps``)."""
+    critic_warmup_steps: int = 0
+    """RL updates at the start of RL that train the critic only: the actor and the temperature
+    stay as they are, so a pretrained actor is not pulled by a critic that has not yet learnt
+    its values (an option the paper does not use; 0: none)."""
     samples_per_insert: float = 8.0
     """Replay sample-to-insert ratio the rate limiter holds (rollout buffer)."""
     min_replay: int = 512
@@ -196,6 +208,10 @@ class TrainConfig:
             object.__setattr__(self, "observation", from_mapping(ObservationConfig, obs))
         if self.bc_action not in ("mean", "argmax", "sample"):
             raise ValueError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
+        if self.pretrain_steps < 0 or self.critic_warmup_steps < 0:
+            raise ValueError("pretrain_steps and critic_warmup_steps must be >= 0")
+        if self.pretrain_steps and self.algo != "bc-sac":
+            raise ValueError(f"pretrain_steps is a bc-sac option, not one of {self.algo!r}")
         if not 0.0 <= self.history_dropout <= 1.0:
             raise ValueError(f"history_dropout must be in [0, 1], not {self.history_dropout}")
         self._check_demos()

@@ -38,7 +38,7 @@ from bcsac.training.transitions import Transitions, drop_history
 
 __all__ = ["Learner", "UPDATE_KINDS"]
 
-UPDATE_KINDS = ("rl", "il", "bc")
+UPDATE_KINDS = ("rl", "il", "bc", "pretrain")
 
 
 def _adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
@@ -84,6 +84,8 @@ class Learner:
             "il": _adam(self.actor.parameters(), cfg.il_lr),
             "alpha": _adam([self.log_alpha], cfg.alpha_lr),
         }
+        if cfg.pretrain_steps:
+            self.optimizers["pretrain"] = _adam(self.actor.parameters(), cfg.pretrain_lr)
 
     @property
     def updates(self) -> int:
@@ -91,12 +93,14 @@ class Learner:
         return sum(self.counts.values())
 
     def next_kind(self) -> str:
-        """``rl``, ``il`` or ``bc``: the update the schedule asks for next."""
+        """``rl``, ``il``, ``bc`` or ``pretrain``: the update the schedule asks for next."""
         if self.cfg.algo == "bc":
             return "bc"
-        if self.cfg.algo == "bc-sac" and self.counts["il"] < self.counts["rl"] // self.cfg.il_every:
-            return "il"
-        return "rl"
+        if self.cfg.algo != "bc-sac":
+            return "rl"
+        if self.counts["pretrain"] < self.cfg.pretrain_steps:
+            return "pretrain"
+        return "il" if self.counts["il"] < self.counts["rl"] // self.cfg.il_every else "rl"
 
     def rl_update(self, batch: Transitions) -> dict[str, float]:
         """One SAC update on a rollout batch -> losses and statistics."""
@@ -111,12 +115,16 @@ class Learner:
             self.cfg.discount,
             self.generator,
         )
+        train_actor = self.counts["rl"] >= self.cfg.critic_warmup_steps
         critic_opt, actor_opt = self.optimizers["critic"], self.optimizers["actor"]
         critic_opt.zero_grad(set_to_none=True)
         actor_opt.zero_grad(set_to_none=True)
-        (losses.critic_loss + losses.actor_loss).backward()  # disjoint parameters
+        if train_actor:
+            (losses.critic_loss + losses.actor_loss).backward()  # disjoint parameters
+            actor_opt.step()
+        else:
+            losses.critic_loss.backward()
         critic_opt.step()
-        actor_opt.step()
         out = {
             "critic_loss": losses.critic_loss.item(),
             "actor_loss": losses.actor_loss.item(),
@@ -124,7 +132,7 @@ class Learner:
             "entropy": float(-losses.log_prob.mean()),
             "alpha": float(alpha),
         }
-        if self.cfg.auto_alpha:
+        if self.cfg.auto_alpha and train_actor:
             loss = alpha_loss(self.log_alpha, losses.log_prob, self.cfg.target_entropy)
             _step(self.optimizers["alpha"], loss)
             out["alpha_loss"] = loss.item()
@@ -142,6 +150,17 @@ class Learner:
         self.counts["il"] += 1
         return {"il_loss": loss.item(), "demo_log_prob": log_prob.mean().item()}
 
+    def pretrain_update(self, batch: Transitions) -> dict[str, float]:
+        """One pretraining update of the actor (``TrainConfig.pretrain_steps``): its negative
+        log-likelihood of a demo batch, with the pretraining optimiser."""
+        batch = batch.to(self.device)
+        obs = drop_history(batch.obs, self.obs_cfg, self.cfg.history_dropout, self.generator)
+        log_prob = self.actor.log_prob(obs, batch.action)
+        loss = imitation_loss(log_prob, 1.0)
+        _step(self.optimizers["pretrain"], loss)
+        self.counts["pretrain"] += 1
+        return {"pretrain_loss": loss.item()}
+
     def bc_update(self, batch: Transitions) -> dict[str, float]:
         """One cross-entropy update of the BC network on a demo batch."""
         assert isinstance(self.policy, BCNet)
@@ -158,7 +177,13 @@ class Learner:
 
     def update(self, kind: str, batch: Transitions) -> dict[str, float]:
         """The update ``kind`` (from :meth:`next_kind`) on ``batch``."""
-        return {"rl": self.rl_update, "il": self.il_update, "bc": self.bc_update}[kind](batch)
+        updates = {
+            "rl": self.rl_update,
+            "il": self.il_update,
+            "bc": self.bc_update,
+            "pretrain": self.pretrain_update,
+        }
+        return updates[kind](batch)
 
     def policy_state(self) -> dict[str, torch.Tensor]:
         """The policy network's weights on the CPU (what the rollout workers load)."""
@@ -184,7 +209,7 @@ class Learner:
             module.load_state_dict(state[name])
         for key, opt in self.optimizers.items():
             opt.load_state_dict(state["optimizers"][key])
-        self.counts = {k: int(v) for k, v in state["counts"].items()}
+        self.counts = {kind: int(state["counts"].get(kind, 0)) for kind in UPDATE_KINDS}
         self.generator.set_state(state["generator"].cpu())
         if self.cfg.algo != "bc":
             with torch.no_grad():

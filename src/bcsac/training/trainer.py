@@ -208,11 +208,14 @@ class _Loop:
         salt = self.learner.updates  # a resumed run's workers get fresh, deterministic seeds
         specs = _specs(self.ds, self.ids, self.cfg, salt, self.obs_cfg)
         self.pool = make_pool(self.cfg.engine, specs, in_process=self.cfg.num_workers == 0)
-        self.pool.dispatch(self.learner.policy_state(), self.cfg.rollout_steps)
+        if self.learner.next_kind() != "pretrain":  # else the first round waits for its end
+            self.pool.dispatch(self.learner.policy_state(), self.cfg.rollout_steps)
 
     def collect(self) -> None:
-        """Insert the dispatched round and dispatch the next one."""
+        """Insert the dispatched round (dispatching it first if none is) and dispatch the next."""
         assert self.pool is not None
+        if not self.pool.in_flight:
+            self.pool.dispatch(self.learner.policy_state(), self.cfg.rollout_steps)
         for transitions, stats in self.pool.collect():
             self.replay.insert(transitions)
             self.limiter.record_insert(transitions.num)
@@ -232,7 +235,7 @@ class _Loop:
             self.limiter.record_sample(self.cfg.batch_size)
         else:
             assert self.demos is not None
-            size = self.cfg.bc_batch_size if kind == "bc" else self.cfg.batch_size
+            size = self.cfg.bc_batch_size if kind in ("bc", "pretrain") else self.cfg.batch_size
             batch = self.demos.sample(size)
         return self.learner.update(kind, batch)
 
