@@ -25,6 +25,9 @@ imitation, 256 for BC), one torch thread:
 The replays are filled from a small synthetic dataset built once (cached with ``--cache``).
 
 Usage:  python benchmarks/learner.py [--updates 90] [--reps 3] [--envs 256] [--cache DIR]
+                                    [--compile]
+
+``--compile`` also times the actor encoder's forward and backward pass under ``torch.compile``.
 """
 
 from __future__ import annotations
@@ -263,11 +266,36 @@ def rollout_rates(
     t_bare = median_s(
         lambda: bare.worker.run(lambda obs: torch.zeros(obs.ego.shape[0], 2), steps), args.reps
     )
+    obs = bare.worker._obs
+    assert obs is not None
+    t_pass = median_s(lambda: actor._act(obs), max(args.reps, 5))
     per = args.envs * steps
     print(f"rollouts, B = {args.envs} segments x {steps} steps, 1 thread:")
     print(f"  actor in the loop : {per / t_policy:8.0f} ego steps/s")
     print(f"  bare simulator    : {per / t_bare:8.0f} ego steps/s (constant action, no network)")
     print(f"  with / without    : {t_bare / t_policy:8.2f}x")
+    print(
+        f"  one actor pass over the {args.envs} scenes: {t_pass * 1e3:.1f} ms, alone a ceiling "
+        f"of {args.envs / t_pass:.0f} ego steps/s"
+    )
+
+
+def compile_rates(args: argparse.Namespace, batch: Transitions) -> None:
+    """``--compile``: the actor encoder's forward and backward pass, eager and compiled."""
+    encoder = Learner(TrainConfig()).actor.encoder
+    compiled = torch.compile(encoder)
+
+    def pass_of(net: Callable[[Any], torch.Tensor]) -> Callable[[], None]:
+        return lambda: net(batch.obs).sum().backward()
+
+    start = time.perf_counter()
+    pass_of(compiled)()
+    print(f"torch.compile of the encoder: first call {time.perf_counter() - start:.1f} s")
+    eager, fast = median_s(pass_of(encoder), 20), median_s(pass_of(compiled), 20)
+    print(
+        f"  encoder forward + backward, batch {batch.num}: eager {eager * 1e3:.2f} ms, "
+        f"compiled {fast * 1e3:.2f} ms ({eager / fast:.2f}x)"
+    )
 
 
 def main() -> None:
@@ -276,6 +304,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--envs", type=int, default=256, help="segments per rollout worker")
     ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile's encoder")
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="bcsac-learnerbench-") as tmp:
@@ -300,6 +329,8 @@ def main() -> None:
         print(f"sampled {3 * args.updates} batches in {time.perf_counter() - start:.2f} s")
         learner_rates(args, ds, batches)
         rollout_rates(args, spec, policy)
+        if args.compile:
+            compile_rates(args, batches["rl"][0])
 
 
 if __name__ == "__main__":

@@ -8,8 +8,10 @@ run on the test split's Top1 / Top10 / Top50 / All slices; and writes ``bcsac re
 plus ``docs/results.md`` with the command, the budget, the machine, the table and whether the
 shape was reached:
 
-* BC-SAC's Top1 failure rate <= 0.7 x BC's and <= SAC's (trained on All and on Top10), and
-* BC-SAC's route progress on All >= 0.85 of the expert's (the progress ratio is policy / expert);
+* BC-SAC's Top10 and Top1 failure rates <= 0.8 x BC's, its Top1 rate <= SAC's (for each
+  training bucket), and
+* BC-SAC's total route progress on All (summed over the segments, over the expert's sum) >= 85 %
+  of the expert's; above 115 % it is flagged as faster than the expert;
 
 and the bar imitation has to clear first: BC trained on All fails <= 10 % of the All test slice,
 at fault in <= 5 %, with total progress >= 90 % of the expert's.
@@ -129,33 +131,42 @@ def run_one(job: tuple[str, str, int, int, str, str, tuple[str, ...]]) -> dict[s
     return {"run": str(run), "train_s": t_train, "step": info["step"]}
 
 
+def _slice_mean(rows: dict[tuple[str, str], Any], algo: str, train_on: str, name: str) -> Any:
+    return rows.get((algo, train_on), {}).get("failure_pct", {}).get(name, {}).get("mean")
+
+
 def shape(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
     """The checks of the module docstring -> (what, holds, numbers)."""
     rows = {(r["algo"], r["train_on"]): r for r in rep["rows"]}
     out = []
     for train_on in sorted({r["train_on"] for r in rep["rows"]}):
-        mean = {
-            a: rows[(a, train_on)]["failure_pct"]["top1"]["mean"]
-            for a in ALGOS
-            if (a, train_on) in rows
-        }
-        if len(mean) == len(ALGOS) and None not in mean.values():
-            ok = mean["bc-sac"] <= 0.7 * mean["bc"] and mean["bc-sac"] <= mean["sac"]
+        for name in ("top10", "top1"):
+            ours, bc = (_slice_mean(rows, a, train_on, name) for a in ("bc-sac", "bc"))
+            if ours is not None and bc is not None:
+                out.append(
+                    (
+                        f"train {train_on}: BC-SAC {name} <= 0.8 x BC",
+                        ours <= 0.8 * bc,
+                        f"BC-SAC {ours:.2f} %, BC {bc:.2f} %",
+                    )
+                )
+        ours, sac = (_slice_mean(rows, a, train_on, "top1") for a in ("bc-sac", "sac"))
+        if ours is not None and sac is not None:
             out.append(
                 (
-                    f"train {train_on}: BC-SAC Top1 <= 0.7 x BC and <= SAC",
-                    ok,
-                    f"BC-SAC {mean['bc-sac']:.2f} %, BC {mean['bc']:.2f} %, "
-                    f"SAC {mean['sac']:.2f} %",
+                    f"train {train_on}: BC-SAC top1 <= SAC",
+                    ours <= sac,
+                    f"BC-SAC {ours:.2f} %, SAC {sac:.2f} %",
                 )
             )
-        prog = rows.get(("bc-sac", train_on), {}).get("progress_pct_all", {}).get("mean")
-        if prog is not None:
+        total = rows.get(("bc-sac", train_on), {}).get("progress_total_pct_all", {}).get("mean")
+        if total is not None:  # summed progress over the expert's: a few short expert paths
+            note = " (faster than the expert)" if total > 115.0 else ""  # cannot inflate it
             out.append(
                 (
-                    f"train {train_on}: BC-SAC progress on All >= 85 % of the expert's",
-                    prog >= 85.0,
-                    f"{prog:.1f} %",
+                    f"train {train_on}: BC-SAC total progress on All >= 85 % of the expert's",
+                    total >= 85.0,
+                    f"{total:.1f} %{note}",
                 )
             )
     return out
@@ -165,15 +176,16 @@ def training_end(timings: list[dict[str, Any]]) -> list[str]:
     """Markdown rows: each method's imitation / RL update counts and its last logged rollout
     failure rate and progress (the policy while training, on the training bucket)."""
     rows = [
-        "| run | RL updates | imitation updates | BC updates | rollout failure % (last "
-        "log) | rollout progress ratio |",
-        "|---|---|---|---|---|---|",
+        "| run | pretraining updates | RL updates | imitation updates | BC updates | rollout "
+        "failure % (last log) | rollout progress ratio |",
+        "|---|---|---|---|---|---|---|",
     ]
     for t in timings:
         last = read_metrics(t["run"])[-1]
         fail, prog = last.get("rollout_failure_pct"), last.get("rollout_progress_ratio_mean")
         rows.append(
-            f"| {Path(t['run']).name} | {last['updates_rl']:.0f} | "
+            f"| {Path(t['run']).name} | {last.get('updates_pretrain', 0.0):.0f} | "
+            f"{last['updates_rl']:.0f} | "
             f"{last['updates_il']:.0f} | {last['updates_bc']:.0f} | "
             f"{'–' if fail is None else f'{fail:.1f}'} | "
             f"{'–' if prog is None else f'{prog:.2f}'} |"

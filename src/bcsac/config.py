@@ -37,12 +37,25 @@ def config_hash(cfg: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+_BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
+def _parse_bool(name: str, text: str) -> bool:
+    """``--set flag=false`` (TOML's spelling), ``False``, ``0``, ``no``, ... -> a bool."""
+    try:
+        return _BOOLS[text.strip().lower()]
+    except KeyError:
+        raise ValueError(f"{name} must be true or false, not {text!r}") from None
+
+
 def _coerce(cls: type, name: str, value: Any) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     if name not in fields:
         known = ", ".join(sorted(fields))
         raise KeyError(f"{cls.__name__} has no field {name!r}; known fields: {known}")
     current_default = fields[name].default
+    if isinstance(current_default, bool) and isinstance(value, str):
+        return _parse_bool(name, value)
     if isinstance(value, str) and not isinstance(current_default, str):
         with contextlib.suppress(ValueError, SyntaxError):
             value = ast.literal_eval(value)
