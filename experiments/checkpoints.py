@@ -8,7 +8,10 @@ checkpoint), and the table pools the seeds of each step: failure, at-fault and r
 with their 95 % Wilson intervals over the pooled counts.
 
 Usage:
-  python experiments/checkpoints.py RUN [RUN ...] [--agents log] [--out table.md]
+  python experiments/checkpoints.py RUN [RUN ...] [--agents log] [--ds DS] [--out table.md]
+
+``--ds`` evaluates on another dataset's test split (a development corpus held out from the one
+the runs trained on). Runs trained with ``--set keep_checkpoints=0`` keep every checkpoint.
 """
 
 from __future__ import annotations
@@ -43,17 +46,18 @@ def checkpoint_view(run: Path, pt: Path) -> Path:
     return view
 
 
-def evaluated(run: Path, agents: str) -> dict[int, dict[str, Any]]:
-    """{step: the All slice of the evaluation of that checkpoint} for every kept checkpoint."""
+def evaluated(run: Path, agents: str, ds: Path | None = None) -> dict[int, dict[str, Any]]:
+    """{step: the All slice of the evaluation of that checkpoint} for every kept checkpoint, on
+    the test split of ``ds`` (default: the run's dataset); an evaluation already in the view is
+    reused when it is of the same dataset."""
     out = {}
+    want = str((ds or Path(json.loads((run / "run.json").read_text())["dataset"])).resolve())
     for pt in sorted((run / CHECKPOINT_DIR).glob("step-*.pt")):
         view = checkpoint_view(run, pt)
         file = view / eval_file(agents)
-        result = (
-            json.loads(file.read_text())
-            if file.is_file()
-            else evaluate(view, on=["all"], device="cpu", agents=agents)
-        )
+        result = json.loads(file.read_text()) if file.is_file() else None
+        if result is None or str(Path(result["dataset"]).resolve()) != want:
+            result = evaluate(view, on=["all"], ds=want, device="cpu", agents=agents)
         out[int(pt.stem.split("-")[1])] = result["slices"]["all"]
     return out
 
@@ -85,9 +89,10 @@ def main() -> None:
     ap.add_argument("runs", type=Path, nargs="+")
     ap.add_argument("--agents", default="log", choices=("log", "idm"))
     ap.add_argument("--out", type=Path, default=None, help="also write the table here")
+    ap.add_argument("--ds", type=Path, default=None, help="evaluate on this dataset's test split")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    rows = table([evaluated(run, args.agents) for run in args.runs])
+    rows = table([evaluated(run, args.agents, args.ds) for run in args.runs])
     print("\n".join(rows))
     if args.out is not None:
         args.out.write_text("\n".join(rows) + "\n")

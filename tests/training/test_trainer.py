@@ -219,3 +219,11 @@ def test_engine_ray_smoke_run(sim_ds: Path, tmp_path: Path) -> None:
     assert info["status"] == "done" and info["step"] == cfg.steps
     assert _timeless(read_metrics(tmp_path / "inline")) == _timeless(read_metrics(tmp_path / "ray"))
     load_policy(tmp_path / "ray")
+
+
+def test_keep_checkpoints(sim_ds: Path, tmp_path: Path) -> None:
+    cfg = replace(SMOKE, algo="bc", checkpoint_every=9)  # checkpoints at 9, 18, 27, 36
+    for keep, kept in ((3, [18, 27, 36]), (0, [9, 18, 27, 36])):
+        train(sim_ds, replace(cfg, keep_checkpoints=keep), tmp_path / f"k{keep}")
+        names = sorted((tmp_path / f"k{keep}" / "checkpoints").glob("step-*.pt"))
+        assert [int(p.stem.split("-")[1]) for p in names] == kept

@@ -91,12 +91,13 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
 
 def save_checkpoint(run: Path, step: int, state: dict[str, Any], keep: int = 3) -> Path:
     """Write ``state`` as checkpoint ``step``, point ``latest.json`` at it and keep the newest
-    ``keep`` checkpoints."""
+    ``keep`` checkpoints (0: every one)."""
     rel = Path(CHECKPOINT_DIR) / f"step-{step:08d}.pt"
     _atomic_torch_save({"step": step, **state}, run / rel)
     write_json_atomic(run / CHECKPOINT_DIR / LATEST, {"step": step, "path": rel.as_posix()})
-    for old in sorted((run / CHECKPOINT_DIR).glob("step-*.pt"))[:-keep]:
-        old.unlink(missing_ok=True)
+    if keep > 0:
+        for old in sorted((run / CHECKPOINT_DIR).glob("step-*.pt"))[:-keep]:
+            old.unlink(missing_ok=True)
     return run / rel
 
 

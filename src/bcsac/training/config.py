@@ -175,6 +175,9 @@ class TrainConfig:
     """local (worker processes on this machine) or ray (the same workers as Ray actors)."""
     checkpoint_every: int = 500
     """Write a checkpoint every this many learner updates (and at the end)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept in the run folder, the newest (0: every one, e.g. for a curve of failure
+    against updates with ``experiments/checkpoints.py``)."""
     log_every: int = 50
     """Write a metrics.jsonl row and TensorBoard scalars every this many learner updates."""
     device: str = "auto"
@@ -208,6 +211,8 @@ class TrainConfig:
             object.__setattr__(self, "observation", from_mapping(ObservationConfig, obs))
         if self.bc_action not in ("mean", "argmax", "sample"):
             raise ValueError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
+        if self.keep_checkpoints < 0:
+            raise ValueError(f"keep_checkpoints must be >= 0, not {self.keep_checkpoints}")
         if self.pretrain_steps < 0 or self.critic_warmup_steps < 0:
             raise ValueError("pretrain_steps and critic_warmup_steps must be >= 0")
         if self.pretrain_steps and self.algo != "bc-sac":

@@ -83,7 +83,14 @@ def _check_dataset(ds: Path, cfg: TrainConfig) -> dict[str, Any]:
     return manifest
 
 
-RESUMABLE_CHANGES = ("steps", "device", "engine", "checkpoint_every", "log_every")
+RESUMABLE_CHANGES = (
+    "steps",
+    "device",
+    "engine",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "log_every",
+)
 """Config fields a resumed run may change: more (or fewer) updates, another device or engine,
 other logging intervals. Every other field must equal the run's."""
 
@@ -263,6 +270,7 @@ class _Loop:
                 "learner": self.learner.state_dict(),
                 "config_hash": config_hash(self.cfg),
             },
+            keep=self.cfg.keep_checkpoints,
         )
 
     def close(self) -> None:
