@@ -27,9 +27,13 @@ script stops when the test split is smaller than ``--min-test`` or Top1 holds fe
 segments.
 
 Usage:
-  python experiments/reproduce.py --cache /tmp/repro [--steps 2000] [--seeds 0 1 2]
+  python experiments/reproduce.py --cache /tmp/repro [--steps 2000 | --budget cpu2] [--seeds 0 1 2]
       [--logs 380] [--parallel 2] [--doc docs/results.md] [--train-on all top10]
       [--algos bc sac bc-sac] [--append] [--min-test 1000] [--agents log idm]
+      [--set FIELD=VALUE ...]
+
+``--budget`` picks updates and options per algorithm from ``BUDGETS`` (``--steps`` and ``--set``
+still apply on top); the runs go to ``CACHE/runs-BUDGET`` (or ``runs-STEPS``).
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from typing import Any
 
 import torch
 
+from bcsac.config import replace_from
 from bcsac.difficulty import pipeline as stages
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.pipeline import ingest
@@ -63,6 +68,37 @@ from bcsac.training.trainer import train
 
 ALGOS = ("bc", "sac", "bc-sac")
 TRAIN_ON = ("all", "top10")
+
+_GENTLE_RL = (
+    "critic_warmup_steps=2000",
+    "il_every=1",
+    "il_lr=1e-4",
+    "actor_lr=1e-5",
+    "alpha=0.001",
+    "target_entropy=-4",
+)
+"""BC-SAC's options in the budgets below, none of them the paper's: the critic learns alone for
+2000 RL updates, then the actor's RL step runs at a tenth of the imitation step's rate, with one
+imitation update per RL update and almost no entropy bonus (docs/results.md, run v5: the
+paper's schedule on a pretrained actor leaves the demonstrations within 250 updates)."""
+
+BUDGETS: dict[str, dict[str, tuple[int, tuple[str, ...]]]] = {
+    "cpu2": {
+        "bc": (12000, ()),
+        "sac": (20000, ()),
+        "bc-sac": (20000, ("pretrain_steps=12000", *_GENTLE_RL)),
+    },
+    "gpu": {
+        "bc": (50000, ("device=auto",)),
+        "sac": (100000, ("device=auto",)),
+        "bc-sac": (100000, ("device=auto", "pretrain_steps=50000", *_GENTLE_RL)),
+    },
+}
+"""``--budget``: per algorithm, (learner updates, ``--set`` overrides). ``cpu2`` fits a run in
+about 15-25 minutes on a 2-core machine (BC's 12000 updates are its checkpoint curve's plateau;
+BC-SAC pretrains its actor on the same 12000 updates' worth of demonstrations, then runs 8000
+more); ``gpu`` is the same recipe at 4-5x the updates, for a CUDA learner (not yet run: no GPU
+was lent to the session that wrote it)."""
 
 
 def make_dataset(root: Path, logs: int) -> Path:
@@ -103,12 +139,16 @@ def check_scale(ds: Path, min_test: int) -> dict[str, int]:
     return {"test": n_test, "top1": n_top1}
 
 
-def run_one(job: tuple[str, str, int, int, str, str, tuple[str, ...]]) -> dict[str, Any]:
+Job = tuple[str, str, int, int, str, str, tuple[str, ...], tuple[str, ...]]
+"""(algo, train_on, seed, steps, dataset, runs folder, agents modes, --set overrides)."""
+
+
+def run_one(job: Job) -> dict[str, Any]:
     """Train and evaluate one (algo, train_on, seed) with the other agents moving as each mode
     of ``agents`` (``log``, ``idm``); a finished run and its evaluations are reused."""
-    algo, train_on, seed, steps, ds, runs, agents = job
+    algo, train_on, seed, steps, ds, runs, agents, overrides = job
     torch.set_num_threads(1)
-    cfg = TrainConfig(
+    base = TrainConfig(
         algo=algo,
         train_on=train_on,
         seed=seed,
@@ -118,6 +158,7 @@ def run_one(job: tuple[str, str, int, int, str, str, tuple[str, ...]]) -> dict[s
         checkpoint_every=max(steps // 4, 1),
         log_every=max(steps // 20, 1),
     )
+    cfg = replace_from(base, list(overrides))
     run = Path(runs) / f"{algo}-{train_on}-s{seed}"
     t0 = time.perf_counter()
     info = train(ds, cfg, run, resume=True)
@@ -160,8 +201,8 @@ def shape(rep: dict[str, Any]) -> list[tuple[str, bool, str]]:
                 )
             )
         total = rows.get(("bc-sac", train_on), {}).get("progress_total_pct_all", {}).get("mean")
-        if total is not None:  # summed progress over the expert's: a few short expert paths
-            note = " (faster than the expert)" if total > 115.0 else ""  # cannot inflate it
+        if total is not None:  # summed over segments: a few short expert paths cannot inflate it
+            note = " (faster than the expert)" if total > 115.0 else ""
             out.append(
                 (
                     f"train {train_on}: BC-SAC total progress on All >= 85 % of the expert's",
@@ -261,6 +302,28 @@ def reactive_section(mode: str, folder: Path) -> list[str]:
     return lines
 
 
+def plan(args: argparse.Namespace) -> dict[str, tuple[int, tuple[str, ...]]]:
+    """Per algorithm: (updates, overrides) from ``--budget`` (or ``--steps`` and the defaults),
+    ``--steps`` and ``--set`` applied on top."""
+    if args.budget is None:
+        chosen = {a: (args.steps or 2000, ()) for a in ALGOS}
+    else:
+        chosen = dict(BUDGETS[args.budget])
+    extra = tuple(args.set or ())
+    return {a: (args.steps or n, (*sets, *extra)) for a, (n, sets) in chosen.items()}
+
+
+def budget_text(args: argparse.Namespace) -> str:
+    """The Markdown of the runs' budget: updates and the options that are not the defaults."""
+    parts = []
+    for algo, (steps, sets) in plan(args).items():
+        if algo in args.algos:
+            options = f" with `{' '.join(sets)}`" if sets else " (`TrainConfig` defaults)"
+            parts.append(f"{algo}: {steps} learner updates{options}")
+    name = f"`--budget {args.budget}`: " if args.budget else ""
+    return name + "; ".join(parts)
+
+
 def write_doc(
     doc: Path,
     args: argparse.Namespace,
@@ -286,8 +349,7 @@ def write_doc(
         "python " + " ".join(sys.argv),
         "```",
         "",
-        f"- **Budget:** {args.steps} learner updates per run (batch 64 for SAC / BC-SAC, 256 for "
-        "BC; the paper's hyper-parameters otherwise, `TrainConfig` defaults), seeds "
+        f"- **Budget:** {budget_text(args)} (batch 64 for SAC / BC-SAC, 256 for BC); seeds "
         f"{' '.join(map(str, args.seeds))}, rollouts in the learner's process.",
         f"- **Data:** {args.logs} synthetic two-minute logs (hazard-rich, seed 7), "
         f"segments {splits}; buckets from the train split's difficulty scores.",
@@ -307,7 +369,7 @@ def write_doc(
     lines += [f"- {'met' if ok else '**not met**'}: {what} ({nums})" for what, ok, nums in checks]
     rl_runs = [t for t in timings if not Path(t["run"]).name.startswith(("bc-all", "bc-top"))]
     if not all(ok for _, ok, _ in shape(rep)) and rl_runs:
-        lines += ["", why_not(timings, args.steps)]
+        lines += ["", why_not(timings, plan(args)["bc-sac"][0])]
     lines += [
         "",
         "## Where each run stood when training stopped",
@@ -322,7 +384,8 @@ def write_doc(
         lines += reactive_section(mode, folder)
     if args.append and doc.is_file():  # a further budget: one more section of the same doc
         body = "\n".join(lines).replace("\n## ", "\n### ").split("\n", 1)[1]
-        title = f"## Another budget: {args.steps} updates, seeds {' '.join(map(str, args.seeds))}"
+        seeds = " ".join(map(str, args.seeds))
+        title = f"## Another budget: {args.budget or plan(args)['bc'][0]} updates, seeds {seeds}"
         lines = [doc.read_text().rstrip(), "", title, body]
     lines += [
         "",
@@ -335,7 +398,18 @@ def write_doc(
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cache", type=Path, required=True)
-    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument(
+        "--steps", type=int, default=None, help="updates per run (default 2000, or the budget's)"
+    )
+    ap.add_argument(
+        "--budget",
+        choices=sorted(BUDGETS),
+        default=None,
+        help="a preset of updates and options per algorithm (BUDGETS in this file)",
+    )
+    ap.add_argument(
+        "--set", action="append", metavar="FIELD=VALUE", help="a TrainConfig override for every run"
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--logs", type=int, default=380)
     ap.add_argument(
@@ -367,9 +441,11 @@ def main() -> None:
     ds = make_dataset(args.cache, args.logs)
     print(f"dataset {ds}: {time.perf_counter() - t_build:.0f} s (0 when reused from --cache)")
     print("evaluation scale:", check_scale(ds, args.min_test))
-    runs = args.cache / f"runs-{args.steps}"
-    jobs = [
-        (a, t, s, args.steps, str(ds), str(runs), tuple(dict.fromkeys(["log", *args.agents])))
+    label = args.budget or str(args.steps or 2000)
+    runs, budget = args.cache / f"runs-{label}", plan(args)
+    agents = tuple(dict.fromkeys(["log", *args.agents]))
+    jobs: list[Job] = [
+        (a, t, s, budget[a][0], str(ds), str(runs), agents, budget[a][1])
         for t in args.train_on
         for a in args.algos
         for s in args.seeds
@@ -378,10 +454,10 @@ def main() -> None:
         timings = list(pool.map(run_one, jobs))
     for t in timings:
         print(f"{t['run']}: {t['step']} updates, {t['train_s']:.0f} s")
-    rep_dir = args.cache / f"report-{args.steps}"
+    rep_dir = args.cache / f"report-{label}"
     rep = report([Path(t["run"]) for t in timings], rep_dir)
     reactive = {
-        mode: args.cache / f"report-{args.steps}-{mode}" for mode in args.agents if mode != "log"
+        mode: args.cache / f"report-{label}-{mode}" for mode in args.agents if mode != "log"
     }
     for mode, folder in reactive.items():
         report([Path(t["run"]) for t in timings], folder, agents=mode)
