@@ -42,8 +42,8 @@ UPDATE_KINDS = ("rl", "il", "bc", "pretrain")
 
 
 def _adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel (one pass over all parameters: about 5x faster than the
-    per-parameter loop at these network sizes on a CPU, the same update)."""
+    """Adam with the fused kernel: one pass over all parameters instead of a loop over them, the
+    same update."""
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
