@@ -9,6 +9,7 @@ import torch
 
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
 from bcsac.training.learner import Learner
+from bcsac.training.losses import SacLosses
 from bcsac.training.transitions import Transitions
 from tests.training.test_encoder import OBS_CFG, random_obs
 
@@ -108,6 +109,25 @@ def test_critic_warmup_leaves_the_actor_and_temperature_alone() -> None:
     lr.rl_update(batch(8, 2))  # the warm-up is over
     assert float(lr.log_alpha.detach()) != alpha0
     assert any(not torch.equal(a, b) for a, b in zip(actor0, lr.actor.parameters(), strict=True))
+
+
+def test_imitation_in_the_actor_step() -> None:
+    lr = learner("bc-sac", imitation_in_actor_step=True)
+    assert [lr.next_kind() for _ in range(3)] == ["rl"] * 3  # no separate imitation updates
+    with pytest.raises(ValueError, match="needs a demo batch"):
+        lr.update("rl", batch(8, 0))
+    out = lr.update("rl", batch(8, 0), batch(8, 1))
+    assert {"il_loss", "demo_log_prob", "q_scale", "actor_loss"} <= set(out)
+    assert lr.counts["rl"] == 1 and lr.counts["il"] == 0
+    lr = learner("bc-sac", imitation_in_actor_step=True, imitation_weight=2.0)
+    demo, zero = batch(16, 5), torch.zeros(4)
+    losses = SacLosses(zero.sum(), torch.tensor(3.0), zero, zero, torch.tensor([-2.0, 2.0]))
+    objective, logged = lr._actor_objective(losses, demo)
+    expected = 3.0 / 2.0 - 2.0 * lr.actor.log_prob(demo.obs, demo.action).mean()
+    torch.testing.assert_close(objective, expected)  # SAC term over mean|Q|, plus lambda x IL
+    assert logged["q_scale"] == 2.0
+    with pytest.raises(ValueError, match="bc-sac option"):
+        TrainConfig(algo="sac", imitation_in_actor_step=True)
 
 
 def test_fixed_alpha_stays_fixed() -> None:

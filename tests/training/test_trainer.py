@@ -100,6 +100,14 @@ def test_pretraining_runs_before_any_rollout(sim_ds: Path, tmp_path: Path) -> No
         loop.close()
 
 
+def test_imitation_in_the_actor_step_samples_demos(sim_ds: Path, tmp_path: Path) -> None:
+    cfg = replace(SMOKE, imitation_in_actor_step=True, log_every=36, checkpoint_every=36)
+    info = train(sim_ds, cfg, tmp_path / "run")
+    assert info["counts"]["rl"] == 36 and info["counts"]["il"] == 0
+    (last,) = read_metrics(tmp_path / "run")
+    assert last["demo_log_prob"] is not None and last["q_scale"] > 0
+
+
 def test_demo_replay_passes_and_perturbation(sim_ds: Path) -> None:
     """demo_passes fill the demo replay; perturb fraction 0 and one pass give the expert replay of
     every segment (in the worker's order); the config checks its demo fields."""

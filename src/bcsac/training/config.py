@@ -124,6 +124,12 @@ class TrainConfig:
     """Polyak rate of the target critic: target <- (1 - tau) target + tau critic, per RL update."""
     il_every: int = 8
     """bc-sac: one imitation update after every this many RL updates."""
+    imitation_in_actor_step: bool = False
+    """bc-sac: one actor objective instead of alternating optimisers (an option the paper does not
+    use). Every RL update's actor loss becomes mean(alpha log pi - min Q) / mean|min Q| +
+    ``imitation_weight`` x mean(-log pi(a_demo | s_demo)) on a demo batch of ``batch_size``: the
+    Q term normalised by its own scale, as in TD3+BC, so ``imitation_weight`` sets the balance
+    under one Adam step. No separate imitation updates are scheduled then."""
     pretrain_steps: int = 0
     """bc-sac: imitation updates of the actor alone before any RL update (an option the paper
     does not use; 0 keeps its schedule). Each maximises the actor's log-likelihood of a demo
@@ -215,6 +221,10 @@ class TrainConfig:
             raise ValueError(f"keep_checkpoints must be >= 0, not {self.keep_checkpoints}")
         if self.pretrain_steps < 0 or self.critic_warmup_steps < 0:
             raise ValueError("pretrain_steps and critic_warmup_steps must be >= 0")
+        if self.imitation_in_actor_step and self.algo != "bc-sac":
+            raise ValueError(
+                f"imitation_in_actor_step is a bc-sac option, not one of {self.algo!r}"
+            )
         if self.pretrain_steps and self.algo != "bc-sac":
             raise ValueError(f"pretrain_steps is a bc-sac option, not one of {self.algo!r}")
         if not 0.0 <= self.history_dropout <= 1.0:

@@ -28,6 +28,7 @@ from bcsac.sim.config import ObservationConfig, SimConfig
 from bcsac.training.actions import to_env
 from bcsac.training.config import TrainConfig
 from bcsac.training.losses import (
+    SacLosses,
     alpha_loss,
     bc_loss,
     imitation_loss,
@@ -100,10 +101,14 @@ class Learner:
             return "rl"
         if self.counts["pretrain"] < self.cfg.pretrain_steps:
             return "pretrain"
+        if self.cfg.imitation_in_actor_step:
+            return "rl"
         return "il" if self.counts["il"] < self.counts["rl"] // self.cfg.il_every else "rl"
 
-    def rl_update(self, batch: Transitions) -> dict[str, float]:
-        """One SAC update on a rollout batch -> losses and statistics."""
+    def rl_update(self, batch: Transitions, demo: Transitions | None = None) -> dict[str, float]:
+        """One SAC update on a rollout batch -> losses and statistics; with
+        ``imitation_in_actor_step``, ``demo`` (a demo batch) adds the imitation term to the
+        actor's loss."""
         batch = batch.to(self.device)
         alpha = self.log_alpha.detach().exp()
         losses = sac_step_losses(
@@ -116,16 +121,18 @@ class Learner:
             self.generator,
         )
         train_actor = self.counts["rl"] >= self.cfg.critic_warmup_steps
+        actor_objective, extra = self._actor_objective(losses, demo)
         critic_opt, actor_opt = self.optimizers["critic"], self.optimizers["actor"]
         critic_opt.zero_grad(set_to_none=True)
         actor_opt.zero_grad(set_to_none=True)
         if train_actor:
-            (losses.critic_loss + losses.actor_loss).backward()  # disjoint parameters
+            (losses.critic_loss + actor_objective).backward()  # disjoint parameters
             actor_opt.step()
         else:
             losses.critic_loss.backward()
         critic_opt.step()
         out = {
+            **extra,
             "critic_loss": losses.critic_loss.item(),
             "actor_loss": losses.actor_loss.item(),
             "q_target_mean": float(losses.target.mean()),
@@ -139,6 +146,25 @@ class Learner:
         polyak_update(self.target_critic, self.critic, self.cfg.tau)
         self.counts["rl"] += 1
         return out
+
+    def _actor_objective(
+        self, losses: SacLosses, demo: Transitions | None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The actor's loss of an RL update (the SAC loss, or with ``imitation_in_actor_step``
+        the normalised SAC loss plus the weighted imitation term) and what to log of it."""
+        if not self.cfg.imitation_in_actor_step:
+            return losses.actor_loss, {}
+        if demo is None:
+            raise ValueError("imitation_in_actor_step needs a demo batch in every RL update")
+        demo = demo.to(self.device)
+        log_prob = self.actor.log_prob(demo.obs, demo.action)
+        q_scale = losses.policy_q.abs().mean().clamp_min(1e-6)
+        il = imitation_loss(log_prob, self.cfg.imitation_weight)
+        return losses.actor_loss / q_scale + il, {
+            "il_loss": il.item(),
+            "demo_log_prob": log_prob.mean().item(),
+            "q_scale": q_scale.item(),
+        }
 
     def il_update(self, batch: Transitions) -> dict[str, float]:
         """One imitation update of the actor on a demo batch."""
@@ -175,10 +201,14 @@ class Learner:
         accuracy = (logits.argmax(dim=-1) == target).float().mean()
         return {"bc_loss": loss.item(), "bc_accuracy": accuracy.item()}
 
-    def update(self, kind: str, batch: Transitions) -> dict[str, float]:
-        """The update ``kind`` (from :meth:`next_kind`) on ``batch``."""
+    def update(
+        self, kind: str, batch: Transitions, demo: Transitions | None = None
+    ) -> dict[str, float]:
+        """The update ``kind`` (from :meth:`next_kind`) on ``batch`` (and, for an RL update with
+        ``imitation_in_actor_step``, the demo batch ``demo``)."""
+        if kind == "rl":
+            return self.rl_update(batch, demo)
         updates = {
-            "rl": self.rl_update,
             "il": self.il_update,
             "bc": self.bc_update,
             "pretrain": self.pretrain_update,

@@ -80,6 +80,8 @@ class SacLosses(NamedTuple):
     """(N,) soft Bellman target y (detached)."""
     log_prob: torch.Tensor
     """(N,) log pi(a|s) of the sampled actions (detached, for :func:`alpha_loss`)."""
+    policy_q: torch.Tensor
+    """(N,) min(q1, q2)(s, a) of the sampled actions (detached, e.g. for the Q term's scale)."""
 
 
 def _log_prob_pre_tanh(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -190,5 +192,9 @@ def sac_step_losses(
     action, log_prob = actor.sample(batch.obs, generator)
     pi_q1, pi_q2 = critic.q_values(embedding.detach(), action, frozen=True)
     return SacLosses(
-        critic_loss(q1, q2, y), actor_loss(log_prob, pi_q1, pi_q2, alpha), y, log_prob.detach()
+        critic_loss(q1, q2, y),
+        actor_loss(log_prob, pi_q1, pi_q2, alpha),
+        y,
+        log_prob.detach(),
+        torch.minimum(pi_q1, pi_q2).detach(),
     )

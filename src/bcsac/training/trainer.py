@@ -240,6 +240,9 @@ class _Loop:
         if kind == "rl":
             batch = self.replay.sample(self.cfg.batch_size)
             self.limiter.record_sample(self.cfg.batch_size)
+            if self.cfg.imitation_in_actor_step:
+                assert self.demos is not None
+                return self.learner.update(kind, batch, self.demos.sample(self.cfg.batch_size))
         else:
             assert self.demos is not None
             size = self.cfg.bc_batch_size if kind in ("bc", "pretrain") else self.cfg.batch_size
