@@ -121,11 +121,12 @@ class Learner:
             self.generator,
         )
         train_actor = self.counts["rl"] >= self.cfg.critic_warmup_steps
-        actor_objective, extra = self._actor_objective(losses, demo)
         critic_opt, actor_opt = self.optimizers["critic"], self.optimizers["actor"]
         critic_opt.zero_grad(set_to_none=True)
         actor_opt.zero_grad(set_to_none=True)
+        extra: dict[str, float] = {}
         if train_actor:
+            actor_objective, extra = self._actor_objective(losses, demo)
             (losses.critic_loss + actor_objective).backward()  # disjoint parameters
             actor_opt.step()
         else:
