@@ -94,11 +94,12 @@ BUDGETS: dict[str, dict[str, tuple[int, tuple[str, ...]]]] = {
         "bc-sac": (100000, ("device=auto", "pretrain_steps=50000", *_GENTLE_RL)),
     },
 }
-"""``--budget``: per algorithm, (learner updates, ``--set`` overrides). ``cpu2`` fits a run in
-about 15-25 minutes on a 2-core machine (BC's 12000 updates are its checkpoint curve's plateau;
-BC-SAC pretrains its actor on the same 12000 updates' worth of demonstrations, then runs 8000
-more); ``gpu`` is the same recipe at 4-5x the updates, for a CUDA learner (not yet run: no GPU
-was lent to the session that wrote it)."""
+"""``--budget``: per algorithm, (learner updates, ``--set`` overrides). ``cpu2`` is sized for a
+2-core machine: BC's 12000 updates are where its checkpoint curve flattens; BC-SAC pretrains its
+actor with the same 12000 updates' worth of demonstrations, then runs 8000 more (15.4 minutes a
+run with two sharing the cores, docs/results.md). ``gpu`` is the same recipe at 4-8x the
+updates, for a CUDA learner; it has not been run (no GPU was lent to the session that wrote
+it)."""
 
 
 def make_dataset(root: Path, logs: int) -> Path:
