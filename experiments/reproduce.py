@@ -97,7 +97,7 @@ BUDGETS: dict[str, dict[str, tuple[int, tuple[str, ...]]]] = {
 """``--budget``: per algorithm, (learner updates, ``--set`` overrides). ``cpu2`` is sized for a
 2-core machine: BC's 12000 updates are where its checkpoint curve flattens; BC-SAC pretrains its
 actor with the same 12000 updates' worth of demonstrations, then runs 8000 more (15.4 minutes a
-run with two sharing the cores, docs/results.md). ``gpu`` is the same recipe at 4-8x the
+run with two sharing the cores, docs/results.md). ``gpu`` is the same recipe at 4-5x the
 updates, for a CUDA learner; it has not been run (no GPU was lent to the session that wrote
 it)."""
 
