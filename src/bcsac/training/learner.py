@@ -157,8 +157,7 @@ class Learner:
             return losses.actor_loss, {}
         if demo is None:
             raise ValueError("imitation_in_actor_step needs a demo batch in every RL update")
-        demo = demo.to(self.device)
-        log_prob = self.actor.log_prob(demo.obs, demo.action)
+        log_prob = self._demo_log_prob(demo)
         q_scale = losses.policy_q.abs().mean().clamp_min(1e-6)
         il = imitation_loss(log_prob, self.cfg.imitation_weight)
         return losses.actor_loss / q_scale + il, {
@@ -167,11 +166,15 @@ class Learner:
             "q_scale": q_scale.item(),
         }
 
+    def _demo_log_prob(self, demo: Transitions) -> torch.Tensor:
+        """(N,) log pi(a_demo | s_demo) of a demo batch, ``history_dropout`` applied to s."""
+        demo = demo.to(self.device)
+        obs = drop_history(demo.obs, self.obs_cfg, self.cfg.history_dropout, self.generator)
+        return self.actor.log_prob(obs, demo.action)
+
     def il_update(self, batch: Transitions) -> dict[str, float]:
         """One imitation update of the actor on a demo batch."""
-        batch = batch.to(self.device)
-        obs = drop_history(batch.obs, self.obs_cfg, self.cfg.history_dropout, self.generator)
-        log_prob = self.actor.log_prob(obs, batch.action)
+        log_prob = self._demo_log_prob(batch)
         loss = imitation_loss(log_prob, self.cfg.imitation_weight)
         _step(self.optimizers["il"], loss)
         self.counts["il"] += 1
@@ -180,10 +183,7 @@ class Learner:
     def pretrain_update(self, batch: Transitions) -> dict[str, float]:
         """One pretraining update of the actor (``TrainConfig.pretrain_steps``): its negative
         log-likelihood of a demo batch, with the pretraining optimiser."""
-        batch = batch.to(self.device)
-        obs = drop_history(batch.obs, self.obs_cfg, self.cfg.history_dropout, self.generator)
-        log_prob = self.actor.log_prob(obs, batch.action)
-        loss = imitation_loss(log_prob, 1.0)
+        loss = imitation_loss(self._demo_log_prob(batch), 1.0)
         _step(self.optimizers["pretrain"], loss)
         self.counts["pretrain"] += 1
         return {"pretrain_loss": loss.item()}
