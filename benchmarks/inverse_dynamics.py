@@ -9,7 +9,8 @@ process, pinned to one core, on the same tracks:
 * (a) bcsac  : ``solve_smooth``, the whole-track banded Levenberg-Marquardt fit;
 * (b) naive  : ``scipy.optimize.least_squares`` once per step (finite-difference Jacobian, bounds),
                from the logged state to the logged corners of the next step;
-* (c) closed : the closed-form inverse of SPEC section 4 (accel = dv/dt, curvature from dheading).
+* (c) closed : the closed-form inverse (docs/inverse_dynamics.md): accel = dv/dt, curvature from
+               dheading.
 
 It also times (d), the same whole-track problem as (a) handed to ``scipy.optimize.least_squares``
 one track at a time with ``jac_sparsity`` (finite differences over the block-banded pattern), to

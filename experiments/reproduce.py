@@ -1,4 +1,4 @@
-"""Reproduce the shape of the paper's table (SPEC section 8) on synthetic data.
+"""Reproduce the shape of the paper's results table (docs/results.md) on synthetic data.
 
 Builds (once; reused from ``--cache``) a hazard-rich synthetic dataset with expert actions,
 difficulty labels, a difficulty model, scores and buckets; trains BC, SAC and BC-SAC on the

@@ -2,8 +2,10 @@
 
 Every config class is a frozen dataclass whose fields each carry a docstring (the attribute
 docstring right below the field). :func:`load` reads a TOML table into one, :func:`replace_from`
-applies ``key=value`` overrides (as the CLI's ``--set`` gives them), and :func:`config_hash` is the
-stable hash that every manifest records.
+applies ``key=value`` overrides (as the CLI's ``--set`` gives them), :func:`resolve` layers the
+sources in the CLI's order (defaults < TOML < ``--set`` < explicit flags), and :func:`config_hash`
+is the stable hash that every manifest records. Bad names and values raise
+:class:`bcsac.errors.ConfigError`.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import json
 import sys
 from pathlib import Path
 from typing import Any, TypeVar
+
+from bcsac.errors import ConfigError, NotFoundError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -45,14 +49,14 @@ def _parse_bool(name: str, text: str) -> bool:
     try:
         return _BOOLS[text.strip().lower()]
     except KeyError:
-        raise ValueError(f"{name} must be true or false, not {text!r}") from None
+        raise ConfigError(f"{name} must be true or false, not {text!r}") from None
 
 
 def _coerce(cls: type, name: str, value: Any) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     if name not in fields:
         known = ", ".join(sorted(fields))
-        raise KeyError(f"{cls.__name__} has no field {name!r}; known fields: {known}")
+        raise ConfigError(f"{cls.__name__} has no field {name!r}; known fields: {known}")
     current_default = fields[name].default
     if isinstance(current_default, bool) and isinstance(value, str):
         return _parse_bool(name, value)
@@ -76,7 +80,12 @@ def load(cls: type[C], path: Path | None, table: str | None = None) -> C:
     """Read ``cls`` from a TOML file (optionally one ``[table]``); defaults if ``path`` is None."""
     if path is None:
         return cls()
-    data = tomllib.loads(Path(path).read_text())
+    if not Path(path).is_file():
+        raise NotFoundError(f"config file {path} does not exist")
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
     if table is not None:
         data = data.get(table, {})
     return from_mapping(cls, data)
@@ -89,10 +98,25 @@ def replace_from(cfg: C, overrides: list[str] | None) -> C:
     changes: dict[str, Any] = {}
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} is not of the form field=value")
+            raise ConfigError(f"override {item!r} is not of the form field=value")
         key, value = item.split("=", 1)
         changes[key.strip()] = _coerce(type(cfg), key.strip(), value.strip())
     return dataclasses.replace(cfg, **changes)  # type: ignore[type-var]
+
+
+def resolve(
+    cls: type[C],
+    path: Path | None,
+    table: str | None,
+    overrides: list[str] | None = None,
+    flags: dict[str, Any] | None = None,
+) -> C:
+    """``cls`` with each source applied over the one before: the defaults, the TOML ``[table]``
+    of ``path``, the ``--set`` ``overrides``, then ``flags`` (field -> value). A flag whose value
+    is None was not given and leaves the field as the sources before it set it."""
+    cfg = replace_from(load(cls, path, table), overrides)
+    given = {k: _coerce(cls, k, v) for k, v in (flags or {}).items() if v is not None}
+    return dataclasses.replace(cfg, **given) if given else cfg  # type: ignore[type-var]
 
 
 def field_docs(cls: type) -> dict[str, str]:

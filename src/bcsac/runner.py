@@ -16,6 +16,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
+from bcsac.errors import RequestError
+
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -46,7 +48,7 @@ def map_shards(
 ) -> list[R]:
     """Apply ``fn`` to every item; return results in item order."""
     if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     if engine == "ray":
         return _map_ray(fn, items, workers, on_done)
     if workers <= 1 or len(items) <= 1:
@@ -97,7 +99,7 @@ def _map_ray(
     try:
         import ray
     except ImportError as exc:  # pragma: no cover
-        raise RuntimeError("--engine ray needs Ray: pip install 'bcsac[ray]'") from exc
+        raise RequestError("--engine ray needs Ray: pip install 'bcsac[ray]'") from exc
     started_here = False
     if not ray.is_initialized():
         if os.environ.get("RAY_ADDRESS"):

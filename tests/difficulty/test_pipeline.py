@@ -96,8 +96,8 @@ def _held_out(ds: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_difficulty_is_learned_on_held_out_vehicle_days(run: dict[str, Any]) -> None:
-    """A small version of the acceptance (SPEC section 5). Measured with this fixture (seed 1) and
-    the default labels (collision or a near miss under 0.3 m): test ROC-AUC 0.817, all held-out
+    """A small version of the acceptance (docs/difficulty.md). Measured with this fixture (seed 1)
+    and the default labels (collision or a near miss under 0.3 m): test ROC-AUC 0.817, all held-out
     rows 0.851, Top10 label rate 3.0x (test) and 6.7x (train) the overall rate."""
     test = run["train"]["test"]
     assert test["n"] >= 100 and test["positives"] >= 15

@@ -14,6 +14,7 @@ import torch
 
 from bcsac.datasets import load_segments
 from bcsac.datasets.api import SegmentArrays
+from bcsac.errors import RequestError
 from bcsac.schema import MapFeatureType
 from bcsac.sim import build as build_module
 from bcsac.sim.build import (
@@ -338,10 +339,10 @@ def test_load_scenes_ids_order_and_errors(sim_ds: Path) -> None:
     assert list(sub.segment_id) == picked
     np.testing.assert_array_equal(_np(sub.ego_log[0]), _np(scene.ego_log[2]))
     np.testing.assert_array_equal(_np(sub.origin_xy[1]), _np(scene.origin_xy[0]))
-    with pytest.raises(KeyError, match=re.escape("nope_000000")):
+    with pytest.raises(RequestError, match=re.escape("nope_000000")):
         load_scenes(sim_ds, "train", segment_ids=[ids[0], "nope_000000"])
     test_ids = load_segments(sim_ds, "test").segment_id.tolist()
-    with pytest.raises(KeyError, match="split 'train'"):
+    with pytest.raises(RequestError, match="split 'train'"):
         load_scenes(sim_ds, "train", segment_ids=test_ids[:1])
 
 
@@ -393,7 +394,7 @@ def test_iter_scene_batches(sim_ds: Path, train_scene: Scene) -> None:
         iter_scene_batches(sim_ds, "train", 1, segment_ids=list(train_scene.segment_id[:2]))
     )
     assert [b.segment_id for b in some] == [train_scene.segment_id[:1], train_scene.segment_id[1:2]]
-    with pytest.raises(KeyError):
+    with pytest.raises(RequestError):
         next(iter_scene_batches(sim_ds, "train", 2, segment_ids=["nope"]))
     with pytest.raises(ValueError, match="batch_size"):
         next(iter_scene_batches(sim_ds, "train", 0))

@@ -1,4 +1,5 @@
-"""The reward of SPEC section 6 at chosen distances, its binary variant, weights and progress."""
+"""The reward of docs/metrics.md ("The reward") at chosen distances, its binary variant, weights
+and progress."""
 
 from __future__ import annotations
 

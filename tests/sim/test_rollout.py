@@ -179,7 +179,7 @@ def test_red_light_running_of_the_logged_ego(train_scene: Scene) -> None:
     mid = 0.5 * (a + b)
     red = log_episode(_with_light(scene, mid, LightState.RED))
     assert red.ran_red_light.all()
-    assert not red.failure.any()  # running a red light is not a failure (SPEC's definition)
+    assert not red.failure.any()  # a red light is not a failure (the paper's; docs/metrics.md)
     assert not log_episode(_with_light(scene, mid, LightState.GREEN)).ran_red_light.any()
     h = scene.ego_log[:, t, 2]
     beside = mid + 3.5 * torch.stack([-h.sin(), h.cos()], -1)

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from bcsac.errors import RequestError
 from bcsac.sim.build import load_scenes
 from bcsac.sim.config import RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
@@ -92,7 +93,7 @@ def test_demo_worker_cycles_in_a_seeded_order(sim_ds: Path) -> None:
     c = DemoWorker(sim_ds, "train", batch_segments=3, seed=0)
     c.load_state_dict(state)  # resumes the saved order
     assert c.next_batch_ids() == rest and c.next_batch_ids() == epoch[0]
-    with pytest.raises(KeyError, match="not in split"):
+    with pytest.raises(RequestError, match="not in split"):
         DemoWorker(sim_ds, "train", segment_ids=["nope"])
 
 

@@ -14,6 +14,7 @@ from torch.distributions.transforms import TanhTransform
 
 from bcsac.sim.observations import Observation
 from bcsac.training.config import EncoderConfig, NetworkConfig
+from bcsac.training.distributions import tanh_gaussian_log_prob, tanh_gaussian_sample
 from bcsac.training.losses import (
     actor_loss,
     alpha_loss,
@@ -22,8 +23,6 @@ from bcsac.training.losses import (
     imitation_loss,
     sac_step_losses,
     soft_q_target,
-    tanh_gaussian_log_prob,
-    tanh_gaussian_sample,
 )
 from bcsac.training.networks import Actor, BCNet, TwinCritic, polyak_update
 from tests.training.test_encoder import OBS_CFG, random_obs

@@ -1,5 +1,5 @@
-"""``report``: evaluated runs grouped by (algo, train_on) over seeds into the SPEC section 8 table,
-its figures and report.json."""
+"""``report``: evaluated runs grouped by (algo, train_on) over seeds into the paper's results
+table (docs/training.md), its figures and report.json."""
 
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def reported(runs: list[Path], tmp_path_factory: pytest.TempPathFactory) -> tupl
 def test_mean_and_std_over_seeds_are_numpys(runs: list[Path], reported: tuple[Path, dict]) -> None:
     _, result = reported
     rows = {(r["algo"], r["train_on"]): r for r in result["rows"]}
-    assert list(rows) == [("sac", "all"), ("bc-sac", "all")]  # SPEC section 8 order
+    assert list(rows) == [("sac", "all"), ("bc-sac", "all")]  # the order of the paper's table
     bcsac = rows[("bc-sac", "all")]
     assert bcsac["seeds"] == [0, 1] and bcsac["runs"] == [str(runs[0]), str(runs[1])]
     evals = [read_eval(r) for r in runs[:2]]

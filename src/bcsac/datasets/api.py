@@ -16,6 +16,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from bcsac.datasets.io import read_manifest
+from bcsac.errors import DataError
 from bcsac.schema import DATASET_TABLES, AgentType, LightState, MapFeatureType, enum_names
 
 
@@ -80,7 +81,7 @@ def split_files(ds: Path, table: str, split: str) -> list[Path]:
     """Part files of one table and split, as the manifest lists them."""
     manifest = read_manifest(ds)
     if table not in manifest["tables"]:
-        raise KeyError(f"{ds} has no table {table!r}; it has {', '.join(manifest['tables'])}")
+        raise DataError(f"{ds} has no table {table!r}; it has {', '.join(manifest['tables'])}")
     files = manifest["tables"][table]["files"]
     return [Path(ds) / f["path"] for f in files if f["split"] == split]
 
@@ -210,7 +211,7 @@ def load_segments(ds: Path | str, split: str = "train") -> SegmentArrays:
     seg = read_table(ds, "segments", split).sort_by("segment_id")
     seg_id = seg["segment_id"].to_numpy(zero_copy_only=False).astype(str)
     if seg_id.size > 1 and (seg_id[1:] == seg_id[:-1]).any():
-        raise ValueError(f"{ds} split {split!r} repeats segment ids; run bcsac validate {ds}")
+        raise DataError(f"{ds} split {split!r} repeats segment ids; run bcsac validate {ds}")
     n_t = int(cfg["num_steps"])
     agents = _agents(ds, split, seg_id, int(cfg["max_agents"]) + 1, n_t)
     counts = _list_lengths(seg["route_x_m"])

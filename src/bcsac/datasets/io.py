@@ -14,6 +14,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bcsac.errors import NotFoundError
+
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
 """Version of the dataset folder layout (manifest + table folders)."""
@@ -79,7 +81,7 @@ def read_manifest(ds: Path) -> dict[str, Any]:
     """Parse ``ds/manifest.json``; raises FileNotFoundError with a clear message if absent."""
     path = Path(ds) / MANIFEST
     if not path.is_file():
-        raise FileNotFoundError(f"{ds} is not a bcsac dataset: {MANIFEST} not found")
+        raise NotFoundError(f"{ds} is not a bcsac dataset: {MANIFEST} not found")
     data: dict[str, Any] = json.loads(path.read_text())
     return data
 

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import pyarrow as pa
 
+from bcsac.errors import RequestError
 from bcsac.schema import BUCKETS_SCHEMA
 
 if TYPE_CHECKING:
@@ -39,7 +40,7 @@ def _tops(tops: Sequence[float]) -> list[float]:
     out = sorted({float(t) for t in tops})
     bad = [t for t in out if not 0.0 < t < 100.0]
     if bad:
-        raise ValueError(f"top percentages must be in (0, 100), not {bad}")
+        raise RequestError(f"top percentages must be in (0, 100), not {bad}")
     return out
 
 

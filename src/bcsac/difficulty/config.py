@@ -8,6 +8,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from bcsac.config import to_dict
+from bcsac.errors import ConfigError
 
 PLANNERS = ("idm", "const-vel")
 """Reference planners that label segments by re-simulation."""
@@ -74,15 +75,15 @@ class DifficultyConfig:
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
-            raise ValueError(f"unknown planner {self.planner!r}; choose one of {PLANNERS}")
+            raise ConfigError(f"unknown planner {self.planner!r}; choose one of {PLANNERS}")
         if not (self.label_on_collision or self.label_on_near_miss):
-            raise ValueError("label_on_collision and label_on_near_miss cannot both be False")
+            raise ConfigError("label_on_collision and label_on_near_miss cannot both be False")
         if self.batch_size < 1 or self.train_batch_size < 1 or self.time_stride < 1:
-            raise ValueError("batch_size, train_batch_size and time_stride must be at least 1")
+            raise ConfigError("batch_size, train_batch_size and time_stride must be at least 1")
         if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in (0, 1), not {self.val_fraction}")
+            raise ConfigError(f"val_fraction must be in (0, 1), not {self.val_fraction}")
         if self.max_epochs < 1 or self.patience < 1:
-            raise ValueError("max_epochs and patience must be at least 1")
+            raise ConfigError("max_epochs and patience must be at least 1")
 
     def stage_config(self, stage: str) -> dict[str, Any]:
         """The fields one stage uses (``label``, ``features``, ``train``), as plain JSON."""

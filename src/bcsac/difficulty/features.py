@@ -28,6 +28,7 @@ import pyarrow.parquet as pq
 from bcsac.datasets.api import SegmentArrays
 from bcsac.datasets.io import read_manifest
 from bcsac.difficulty.config import DifficultyConfig
+from bcsac.errors import DataError, NotFoundError
 from bcsac.runner import map_shards
 from bcsac.schema import AgentType, enum_names
 
@@ -580,7 +581,7 @@ def _segment_rows(agents: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     first = np.r_[True, seg_of_row[1:] != seg_of_row[:-1]] if len(seg_of_row) else np.zeros(0, bool)
     segment_id = seg_of_row[first]
     if len(np.unique(segment_id)) != len(segment_id):
-        raise ValueError("agents rows of one segment are not contiguous")
+        raise DataError("agents rows of one segment are not contiguous")
     return segment_id, np.cumsum(first) - 1
 
 
@@ -682,7 +683,7 @@ def scenes_from_arrays(arrays: SegmentArrays, stride: int = 1) -> LoggedScenes:
 def _split_files(manifest: dict, table: str, split: str) -> list[str]:
     entry = manifest.get("tables", {}).get(table)
     if entry is None:
-        raise FileNotFoundError(f"the dataset has no {table} table; run bcsac ingest first")
+        raise NotFoundError(f"the dataset has no {table} table; run bcsac ingest first")
     return [f["path"] for f in entry["files"] if f["split"] == split]
 
 
@@ -818,7 +819,7 @@ def segment_features(
     order = np.argsort(seg, kind="stable")
     seg, x = seg[order], x[order].astype(np.float32)
     if len(seg) != len(ids) or (seg != ids).any():
-        raise ValueError(f"split {split!r}: the agents table does not cover the segments table")
+        raise DataError(f"split {split!r}: the agents table does not cover the segments table")
     return ids, keys, x
 
 

@@ -19,6 +19,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from bcsac.difficulty.config import DifficultyConfig
+from bcsac.errors import DataError, NotFoundError
 from bcsac.schema import LABELS_SCHEMA
 from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import SimConfig
@@ -94,7 +95,7 @@ def label_segments(
 
 def _read_user_file(path: Path) -> pa.Table:
     if not path.is_file():
-        raise FileNotFoundError(f"label file {path} does not exist")
+        raise NotFoundError(f"label file {path} does not exist")
     name = path.name.lower()
     try:
         if name.endswith((".csv", ".csv.gz", ".tsv")):
@@ -104,21 +105,21 @@ def _read_user_file(path: Path) -> pa.Table:
         return pq.read_table(path)
     except (pa.ArrowException, OSError) as exc:
         kind = "CSV" if name.endswith((".csv", ".csv.gz", ".tsv")) else "Parquet"
-        raise ValueError(f"{path}: not a readable {kind} label file ({exc})") from exc
+        raise DataError(f"{path}: not a readable {kind} label file ({exc})") from exc
 
 
 def _label_values(column: pa.ChunkedArray, path: Path) -> np.ndarray:
     """A label column (bool, integers or floats of 0 / 1) -> (N,) int8; ValueError otherwise."""
     if column.null_count:
-        raise ValueError(f"{path}: {column.null_count} row(s) without a label")
+        raise DataError(f"{path}: {column.null_count} row(s) without a label")
     kind = column.type
     if not (pa.types.is_boolean(kind) or pa.types.is_integer(kind) or pa.types.is_floating(kind)):
-        raise ValueError(f"{path}: label must be 0/1 or true/false, not {kind}")
+        raise DataError(f"{path}: label must be 0/1 or true/false, not {kind}")
     values = column.to_numpy(zero_copy_only=False).astype(np.float64)
     bad = ~np.isin(values, (0.0, 1.0))
     if bad.any():
         shown = ", ".join(str(v) for v in np.unique(values[bad])[:5])
-        raise ValueError(f"{path}: label must be 0 or 1; found {shown}")
+        raise DataError(f"{path}: label must be 0 or 1; found {shown}")
     return values.astype(np.int8)
 
 
@@ -132,18 +133,18 @@ def import_labels(path: Path | str) -> pa.Table:
     table = _read_user_file(path)
     missing = [c for c in ("segment_id", "label") if c not in table.column_names]
     if missing:
-        raise ValueError(
+        raise DataError(
             f"{path}: missing column(s) {', '.join(missing)}; a label file needs segment_id and "
             f"label (it has {', '.join(table.column_names) or 'none'})"
         )
     if table["segment_id"].null_count:
-        raise ValueError(f"{path}: {table['segment_id'].null_count} row(s) without a segment_id")
+        raise DataError(f"{path}: {table['segment_id'].null_count} row(s) without a segment_id")
     ids = pc.cast(table["segment_id"], pa.string()).to_numpy(zero_copy_only=False).astype(str)
     label = _label_values(table["label"], path)
     uniq, counts = np.unique(ids, return_counts=True)
     if (counts > 1).any():
         shown = ", ".join(uniq[counts > 1][:5])
-        raise ValueError(f"{path}: segment ids repeat: {shown}")
+        raise DataError(f"{path}: segment ids repeat: {shown}")
     order = np.argsort(ids, kind="stable")
     n = len(ids)
     return pa.Table.from_arrays(

@@ -27,6 +27,7 @@ from torch import nn
 
 from bcsac.difficulty.config import DifficultyConfig
 from bcsac.difficulty.evaluate import binary_metrics
+from bcsac.errors import DataError, NotFoundError
 
 log = logging.getLogger(__name__)
 
@@ -210,7 +211,7 @@ def train_model(
     if x.ndim != 2 or len(x) != len(y) or len(y) != len(keys):
         raise ValueError(f"features {x.shape}, labels {y.shape} and keys {np.shape(keys)} differ")
     if len(y) < 2 or y.min() == y.max():
-        raise ValueError("training needs positive and negative labels")
+        raise DataError("training needs positive and negative labels")
     held = validation_mask(keys, cfg.val_fraction, cfg.val_salt)
     mean, std = standardisation(x[~held])
     weight = pos_weight(y[~held], cfg.class_weighted)
@@ -292,16 +293,16 @@ def load_model(path: Path | str) -> DifficultyModel:
     """Read a model file written by :func:`save_model` (tensors and plain data only)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no difficulty model at {path}; run bcsac difficulty train")
+        raise NotFoundError(f"no difficulty model at {path}; run bcsac difficulty train")
     bundle = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(bundle, dict) or bundle.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{path} is not a bcsac difficulty model")
+        raise DataError(f"{path} is not a bcsac difficulty model")
     if int(bundle.get("version", 0)) > MODEL_VERSION:
-        raise ValueError(
+        raise DataError(
             f"{path} has model version {bundle['version']}; this bcsac reads {MODEL_VERSION}"
         )
     if bundle.get("transform") != TRANSFORM:
-        raise ValueError(
+        raise DataError(
             f"{path} uses feature transform {bundle.get('transform')!r}, not "
             f"{TRANSFORM!r}; retrain it"
         )

@@ -61,6 +61,7 @@ from bcsac.difficulty.features import FEATURE_NAMES, segment_features, shard_job
 from bcsac.difficulty.labels import import_labels, label_array, label_segments, merge_labels
 from bcsac.difficulty.model import load_model, model_format, save_model, train_model
 from bcsac.difficulty.score import check_feature_names, score_segments
+from bcsac.errors import DataError, NotFoundError
 from bcsac.schema import BUCKETS_SCHEMA, DIFFICULTY_SCHEMA, FEATURES_SCHEMA, LABELS_SCHEMA
 
 log = logging.getLogger(__name__)
@@ -114,13 +115,13 @@ def _up_to_date(
 
 def _require(manifest: dict[str, Any], ds: Path, table: str, hint: str) -> None:
     if table not in manifest.get("tables", {}):
-        raise FileNotFoundError(f"{ds} has no {table} table; run {hint} first")
+        raise NotFoundError(f"{ds} has no {table} table; run {hint} first")
 
 
 def _dataset(ds: Path | str) -> tuple[Path, dict[str, Any]]:
     ds = Path(ds)
     if not ds.is_dir():
-        raise FileNotFoundError(f"{ds} does not exist")
+        raise NotFoundError(f"{ds} does not exist")
     return ds, read_manifest(ds)
 
 
@@ -201,7 +202,7 @@ def _user_labels_by_split(ds: Path, splits: list[str], path: Path) -> dict[str, 
             ds,
         )
     if matched == 0:
-        raise ValueError(f"none of the {user.num_rows} segment ids in {path} is in {ds}")
+        raise DataError(f"none of the {user.num_rows} segment ids in {path} is in {ds}")
     return out
 
 
@@ -362,9 +363,7 @@ def train(
     cfg = cfg or DifficultyConfig()
     ds, manifest = _dataset(ds)
     if LABELS_TABLE not in manifest.get("tables", {}):
-        raise FileNotFoundError(
-            f"{ds} has no difficulty labels; run bcsac difficulty label {ds} first"
-        )
+        raise NotFoundError(f"{ds} has no difficulty labels; run bcsac difficulty label {ds} first")
     inputs = inputs_record(manifest, FEATURE_TABLES + (LABELS_TABLE,))
     config = {
         **cfg.stage_config("train"),
@@ -383,7 +382,7 @@ def train(
         return dict(manifest["quality"]["difficulty"])
     _, keys, x, y = _labelled_features(ds, "train", cfg, workers)
     if len(y) == 0:
-        raise ValueError(f"{ds}: no labelled train segment; run bcsac difficulty label first")
+        raise DataError(f"{ds}: no labelled train segment; run bcsac difficulty label first")
     epochs = (lambda e, _loss: on_progress(e, cfg.max_epochs)) if on_progress else None
     model = train_model(x, y, keys, cfg, FEATURE_NAMES, on_epoch=epochs)
     metrics = _quality(model.metrics, model.model_id)
@@ -496,18 +495,18 @@ def _reference(
     if reference is None:
         ref = scores.get("train")
         if ref is None or ref.num_rows == 0:
-            raise ValueError(f"{ds} has no scored train segments to take percentiles of")
+            raise DataError(f"{ds} has no scored train segments to take percentiles of")
         return ref["score"].to_numpy(), {"reference": "train"}
     ref_ds, ref_manifest = _dataset(reference)
     ref_scores = _scores(ref_ds, ref_manifest, _splits(ref_manifest))
     table = pa.concat_tables(ref_scores.values())
     if table.num_rows == 0:
-        raise ValueError(f"reference {ref_ds} has no scored segments")
+        raise DataError(f"reference {ref_ds} has no scored segments")
     models = set(table["model"].to_pylist()) | {
         m for t in scores.values() for m in t["model"].to_pylist()
     }
     if len(models) > 1:
-        raise ValueError(
+        raise DataError(
             f"{ds} and the reference {ref_ds} were scored by different models "
             f"({', '.join(sorted(models))}); score both with one model"
         )

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from bcsac.difficulty.model import DifficultyModel, probabilities
+from bcsac.errors import DataError
 
 
 def check_feature_names(model: DifficultyModel, names: Sequence[str]) -> None:
@@ -14,7 +15,7 @@ def check_feature_names(model: DifficultyModel, names: Sequence[str]) -> None:
     if tuple(names) != tuple(model.feature_names):
         missing = [n for n in model.feature_names if n not in names]
         extra = [n for n in names if n not in model.feature_names]
-        raise ValueError(
+        raise DataError(
             "the model was trained on other features than this bcsac computes "
             f"(missing: {missing or 'none'}; new: {extra or 'none'}; or another order); "
             "retrain it with bcsac difficulty train"

@@ -42,6 +42,7 @@ from bcsac.datasets.io import (
     write_part_file,
     write_parts,
 )
+from bcsac.errors import AlreadyExistsError
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.errors import Reject, RejectedInput
 from bcsac.ingest.formats import InputUnit, discover, read_unit
@@ -258,7 +259,7 @@ def ingest(
             log.info("%s is up to date with %s; nothing to do", out, root)
             return IngestReport(str(out), True, manifest)
     if out.exists() and not overwrite:
-        raise FileExistsError(
+        raise AlreadyExistsError(
             f"{out} already exists and was made from other inputs or another config; "
             "pass --overwrite to replace it"
         )

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from bcsac.dynamics import BicycleParams
+from bcsac.errors import ConfigError
 
 MODES = ("smooth", "per-step")
 AGENT_SETS = ("ego", "vehicles")
@@ -69,11 +70,11 @@ class InverseDynamicsConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+            raise ConfigError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
         if self.agents not in AGENT_SETS:
-            raise ValueError(f"agents must be one of {', '.join(AGENT_SETS)}, not {self.agents!r}")
+            raise ConfigError(f"agents must be one of {', '.join(AGENT_SETS)}, not {self.agents!r}")
         if not self.min_accel_mps2 < 0.0 < self.max_accel_mps2 or self.max_steer_rad <= 0.0:
-            raise ValueError("action bounds must bracket zero")
+            raise ConfigError("action bounds must bracket zero")
 
     def bicycle(self) -> BicycleParams:
         """The bicycle model these fields describe."""

@@ -44,6 +44,7 @@ from bcsac.datasets.io import (
     write_json_atomic,
     write_parts,
 )
+from bcsac.errors import NotFoundError, RequestError
 from bcsac.inverse_dynamics.config import InverseDynamicsConfig
 from bcsac.inverse_dynamics.fit import TrackFit, fit_in_batches
 from bcsac.inverse_dynamics.quality import empty_quality, merge, shard_quality, summarise
@@ -346,14 +347,14 @@ def infer_actions(
     cfg = cfg or InverseDynamicsConfig()
     ds = Path(ds)
     if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     if workers < 1:
-        raise ValueError(f"workers must be at least 1, not {workers}")
+        raise RequestError(f"workers must be at least 1, not {workers}")
     if not ds.is_dir():
-        raise FileNotFoundError(f"{ds} does not exist")
+        raise NotFoundError(f"{ds} does not exist")
     manifest = read_manifest(ds)
     if "agents" not in manifest.get("tables", {}):
-        raise FileNotFoundError(f"{ds} has no agents table; run bcsac ingest first")
+        raise NotFoundError(f"{ds} has no agents table; run bcsac ingest first")
     shards = plan_shards(manifest)
     cfg_hash, inputs = config_hash(cfg), inputs_record(shards)
     if _up_to_date(ds, manifest, cfg_hash, inputs):

@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 
 from bcsac.datasets.api import SegmentArrays, load_segments, read_table
 from bcsac.datasets.io import read_manifest
+from bcsac.errors import DataError, RequestError
 from bcsac.geometry import group_starts, wrap_angle
 from bcsac.schema import MapFeatureType
 from bcsac.sim.config import ObservationConfig, SimConfig
@@ -82,7 +83,8 @@ def _padded(mask: np.ndarray, values: np.ndarray, width: int = 0) -> tuple[np.nd
 def select_segments(
     arrays: SegmentArrays, segment_ids: list[str], where: str = "these segments"
 ) -> SegmentArrays:
-    """The segments ``segment_ids`` of ``arrays``, in that order. KeyError names unknown ids."""
+    """The segments ``segment_ids`` of ``arrays``, in that order. RequestError names unknown
+    ids."""
     wanted = np.asarray(segment_ids, dtype=str)
     order = np.argsort(arrays.segment_id)
     sorted_ids = arrays.segment_id[order]
@@ -91,7 +93,7 @@ def select_segments(
     if not found.all():
         missing = wanted[~found].tolist()
         shown = ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else "")
-        raise KeyError(f"{len(missing)} segment ids are not in {where}: {shown}")
+        raise RequestError(f"{len(missing)} segment ids are not in {where}: {shown}")
     rows = order[pos]
     n = arrays.num_segments
     return dataclasses.replace(
@@ -169,7 +171,7 @@ def _ego_action_rows(
     for name in ("steer_rad", "accel_mps2"):
         flat = pc.list_flatten(table[name]).to_numpy(zero_copy_only=False)
         if flat.shape[0] != table.num_rows * n_actions:
-            raise ValueError(f"actions.{name} must hold {n_actions} values per row")
+            raise DataError(f"actions.{name} must hold {n_actions} values per row")
         out[name] = flat.reshape(table.num_rows, n_actions).astype(np.float64)[keep]
     return order[pos][keep], out
 
@@ -586,8 +588,8 @@ def read_split(
     ds: Path | str, split: str, segment_ids: list[str] | None = None
 ) -> tuple[SegmentArrays, pa.Table | None, list[str]]:
     """The split's arrays, its ego ``actions`` rows (None without the table) and the segment ids
-    to use (``segment_ids``, default every one), read once; KeyError names the ids that are not
-    in the split."""
+    to use (``segment_ids``, default every one), read once; RequestError names the ids that are
+    not in the split."""
     arrays = load_segments(ds, split)
     ids = arrays.segment_id.tolist() if segment_ids is None else list(segment_ids)
     select_segments(arrays, ids, f"split {split!r} of {ds}")  # unknown ids fail here
@@ -605,7 +607,7 @@ def load_scenes(
     """The segments ``segment_ids`` (in that order; default every one, sorted) of ``split`` in
     dataset ``ds`` as one Scene, with the ego's fitted actions when the dataset has them.
 
-    KeyError names the ids that are not in the split.
+    RequestError names the ids that are not in the split.
     """
     arrays = load_segments(ds, split)
     if segment_ids is not None:
@@ -628,7 +630,7 @@ def iter_scene_batches(
     when it is reached, so device memory holds one batch at a time.
     """
     if batch_size < 1:
-        raise ValueError(f"batch_size must be at least 1, not {batch_size}")
+        raise RequestError(f"batch_size must be at least 1, not {batch_size}")
     arrays, actions, ids = read_split(ds, split, segment_ids)  # unknown ids fail before any batch
     for start in range(0, len(ids), batch_size):
         batch = select_segments(arrays, ids[start : start + batch_size])

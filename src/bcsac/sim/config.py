@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bcsac.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -51,7 +53,7 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if self.agents not in AGENT_MODES:
-            raise ValueError(
+            raise ConfigError(
                 f"unknown agents mode {self.agents!r}: use {' or '.join(AGENT_MODES)} "
                 "(log: the other agents replay their log; idm: they react to the ego)"
             )
@@ -135,13 +137,13 @@ class ObservationConfig:
         if isinstance(self.route_probe_m, list):
             object.__setattr__(self, "route_probe_m", tuple(self.route_probe_m))
         if self.version != OBSERVATION_VERSION:
-            raise ValueError(
+            raise ConfigError(
                 f"observation version {self.version} is not the one this bcsac computes "
                 f"({OBSERVATION_VERSION}); retrain the policy"
             )
         if min(self.num_agents, self.num_lights, self.num_road_points) < 0:
-            raise ValueError("num_agents, num_road_points and num_lights must be >= 0")
+            raise ConfigError("num_agents, num_road_points and num_lights must be >= 0")
         if self.num_route_points < 1:
-            raise ValueError("num_route_points must be at least 1")
+            raise ConfigError("num_route_points must be at least 1")
         if self.history_steps < 0 or self.history_stride < 1:
-            raise ValueError("history_steps must be >= 0 and history_stride >= 1")
+            raise ConfigError("history_steps must be >= 0 and history_stride >= 1")

@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from bcsac.errors import RequestError
 from bcsac.schema import AgentType, LightState, MapFeatureType
 from bcsac.sim.config import ObservationConfig
 from bcsac.sim.geometry import RouteTable
@@ -220,7 +221,7 @@ class Observer:
         self.cfg = cfg = cfg or ObservationConfig()
         width = scene.road_cells.shape[2]
         if width < cfg.num_road_points:
-            raise ValueError(
+            raise RequestError(
                 f"the scene's road_cells list {width} points per cell, fewer than "
                 f"num_road_points={cfg.num_road_points}; build it with this ObservationConfig"
             )

@@ -18,6 +18,7 @@ import torch
 
 from bcsac.datasets.api import read_table
 from bcsac.datasets.io import read_manifest
+from bcsac.errors import DataError, NotFoundError, RequestError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.policies import POLICIES, make_policy
 from bcsac.sim.rollout import Rollout, run_episodes, simulate_split
@@ -38,14 +39,14 @@ def check_device(device: str) -> str:
     try:
         kind = torch.device(device).type
     except RuntimeError as exc:
-        raise ValueError(f"unknown device {device!r}; use cpu or cuda") from exc
+        raise RequestError(f"unknown device {device!r}; use cpu or cuda") from exc
     if kind == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
+        raise RequestError(
             f"device {device!r} asked for, but torch sees no CUDA GPU "
             f"(torch {torch.__version__}, CUDA build {torch.version.cuda}); use cpu"
         )
     if kind not in ("cpu", "cuda"):
-        raise ValueError(f"unsupported device {device!r}; use cpu or cuda")
+        raise RequestError(f"unsupported device {device!r}; use cpu or cuda")
     return device
 
 
@@ -66,7 +67,7 @@ def cpu_threads(device: str, threads: int | None = None) -> Iterator[int]:
     ):
         wanted = 1
     if wanted is not None and wanted < 1:
-        raise ValueError(f"threads must be at least 1, not {wanted}")
+        raise RequestError(f"threads must be at least 1, not {wanted}")
     if wanted is not None:
         torch.set_num_threads(wanted)
     try:
@@ -78,7 +79,7 @@ def cpu_threads(device: str, threads: int | None = None) -> Iterator[int]:
 def require_actions(ds: Path | str, split: str, segment_ids: Sequence[str]) -> None:
     """ValueError unless ``ds`` has expert actions; warns about selected egos without any."""
     if "actions" not in read_manifest(Path(ds)).get("tables", {}):
-        raise ValueError(
+        raise DataError(
             f"the expert policy replays inferred actions, and {ds} has none yet: "
             f"run `bcsac infer-actions {ds}` first (or pick --policy const-vel / idm)"
         )
@@ -98,7 +99,7 @@ def check_policies(names: Sequence[str]) -> tuple[str, ...]:
     """Unique built-in policy names in the given order; ValueError for an unknown one."""
     unknown = [n for n in names if n not in POLICIES]
     if unknown or not names:
-        raise ValueError(
+        raise RequestError(
             f"unknown policy {', '.join(map(repr, unknown)) or '(none)'}; "
             f"choose from {', '.join(POLICIES)}"
         )
@@ -133,13 +134,13 @@ def plan_simulation(
 ) -> SimulationPlan:
     """Check everything a simulation needs before it starts (ValueError with a message if not)."""
     if not Path(ds).exists():
-        raise FileNotFoundError(f"{ds} does not exist")
+        raise NotFoundError(f"{ds} does not exist")
     names = check_policies(policies)
     if batch_size < 1:
-        raise ValueError(f"batch size must be at least 1, not {batch_size}")
+        raise RequestError(f"batch size must be at least 1, not {batch_size}")
     ids = select_segments(ds, split, segment_ids, bucket)
     if not ids:
-        raise ValueError(f"split {split!r} of {ds} has no segments")
+        raise DataError(f"split {split!r} of {ds} has no segments")
     if "expert" in names:
         require_actions(ds, split, ids)
     device = check_device(device)
@@ -209,12 +210,12 @@ def render_segment(
 
     out = Path(out)
     if out.suffix.lower() not in IMAGE_SUFFIXES:
-        raise ValueError(f"the output must end in .png or .gif, not {out.name!r}")
+        raise RequestError(f"the output must end in .png or .gif, not {out.name!r}")
     if every < 1:
-        raise ValueError(f"every must be at least 1 step, not {every}")
+        raise RequestError(f"every must be at least 1 step, not {every}")
     (name,) = check_policies([policy])
     if not Path(ds).exists():
-        raise FileNotFoundError(f"{ds} does not exist")
+        raise NotFoundError(f"{ds} does not exist")
     split = split or find_split(ds, segment_id)
     check_segments(ds, split, [segment_id])
     if name == "expert":

@@ -23,6 +23,7 @@ from typing import Protocol
 import torch
 
 from bcsac.dynamics import IdmParams, idm_accel, step_torch
+from bcsac.errors import RequestError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import action_bounds, route_position
 from bcsac.sim.observations import Observation
@@ -322,4 +323,4 @@ def make_policy(name: str) -> Policy:
         return IdmPolicy()
     if name == "tracker":
         return TrackerPolicy()
-    raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+    raise RequestError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")

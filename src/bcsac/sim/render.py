@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from bcsac.dynamics import corners
+from bcsac.errors import RequestError
 from bcsac.schema import AgentType, MapFeatureType
 from bcsac.sim.rollout import Rollout
 from bcsac.sim.scene import Scene
@@ -323,7 +324,7 @@ class Animation:
 def frame_states(num_states: int, every: int) -> tuple[int, ...]:
     """States 0, every, 2 every, ... and always the last one."""
     if every < 1:
-        raise ValueError(f"every must be at least 1, not {every}")
+        raise RequestError(f"every must be at least 1, not {every}")
     states = list(range(0, num_states, every))
     return tuple(states if states[-1] == num_states - 1 else [*states, num_states - 1])
 

@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 
 from bcsac.datasets.api import read_table
 from bcsac.datasets.io import read_manifest
+from bcsac.errors import DataError, RequestError
 
 SPLITS = ("train", "test")
 BUCKETS_TABLE = "buckets"
@@ -20,7 +21,7 @@ BUCKETS_TABLE = "buckets"
 def split_segment_ids(ds: Path | str, split: str) -> list[str]:
     """Sorted segment ids of ``split`` (ValueError for a split name the dataset does not use)."""
     if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+        raise RequestError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
     table = read_table(ds, "segments", split, columns=["segment_id"])
     return sorted(table["segment_id"].to_pylist())
 
@@ -31,7 +32,7 @@ def check_segments(ds: Path | str, split: str, segment_ids: Sequence[str]) -> li
     missing = [s for s in segment_ids if s not in known]
     if missing:
         shown = ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else "")
-        raise ValueError(f"{len(missing)} segment id(s) not in split {split!r} of {ds}: {shown}")
+        raise RequestError(f"{len(missing)} segment id(s) not in split {split!r} of {ds}: {shown}")
     return list(segment_ids)
 
 
@@ -44,7 +45,7 @@ def bucket_members(ds: Path | str, split: str, bucket: str) -> list[str]:
     """
     entry = read_manifest(Path(ds)).get("tables", {}).get(BUCKETS_TABLE)
     if entry is None:
-        raise ValueError(
+        raise DataError(
             f"{ds} has no difficulty buckets (no {BUCKETS_TABLE!r} table in its manifest); "
             f"run `bcsac bucket {ds}` first"
         )
@@ -57,7 +58,7 @@ def bucket_members(ds: Path | str, split: str, bucket: str) -> list[str]:
     members &= set(split_segment_ids(ds, split))
     if not members:
         have = ", ".join(names) or "none"
-        raise ValueError(f"no {split} segment of {ds} is in bucket {bucket!r} (buckets: {have})")
+        raise RequestError(f"no {split} segment of {ds} is in bucket {bucket!r} (buckets: {have})")
     return sorted(members)
 
 
@@ -70,7 +71,7 @@ def select_segments(
     """The segments to simulate, in order: ``segment_ids`` as given, the members of ``bucket``, or
     (with neither) every segment of ``split``. Every id is checked against the split."""
     if segment_ids is not None and bucket is not None:
-        raise ValueError("give segment ids or a bucket, not both")
+        raise RequestError("give segment ids or a bucket, not both")
     if bucket is not None:
         return bucket_members(ds, split, bucket)
     if segment_ids is not None:
@@ -83,4 +84,4 @@ def find_split(ds: Path | str, segment_id: str, splits: Sequence[str] = SPLITS) 
     for split in splits:
         if segment_id in split_segment_ids(ds, split):
             return split
-    raise ValueError(f"segment {segment_id!r} is in no split of {ds} ({', '.join(splits)})")
+    raise RequestError(f"segment {segment_id!r} is in no split of {ds} ({', '.join(splits)})")

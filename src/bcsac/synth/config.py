@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bcsac.errors import ConfigError
+
 __all__ = ["SynthConfig", "HazardEvent", "HAZARD_KINDS"]
 
 HAZARD_KINDS: tuple[str, ...] = ("cut_in", "hard_brake", "ped_step_out", "red_light_runner")
@@ -22,7 +24,7 @@ class SynthConfig:
 
     seed: int = 0
     """Seed of every random stream; a log is deterministic in ``(config, index)``."""
-    num_logs: int = 4
+    num_logs: int = 8
     """How many logs :func:`bcsac.synth.generate` yields (indices ``0..num_logs-1``)."""
     minutes: float = 1.0
     """Length of each log, minutes."""
@@ -80,9 +82,9 @@ class SynthConfig:
     def __post_init__(self) -> None:
         unknown = set(self.hazard_kinds) - set(HAZARD_KINDS)
         if unknown:
-            raise ValueError(f"unknown hazard kinds {sorted(unknown)}; known: {HAZARD_KINDS}")
+            raise ConfigError(f"unknown hazard kinds {sorted(unknown)}; known: {HAZARD_KINDS}")
         if self.rate_hz <= 0 or self.internal_rate_hz <= 0 or self.minutes <= 0:
-            raise ValueError("rate_hz, internal_rate_hz and minutes must be positive")
+            raise ConfigError("rate_hz, internal_rate_hz and minutes must be positive")
 
 
 @dataclass(frozen=True)

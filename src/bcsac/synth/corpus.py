@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from bcsac.errors import RequestError
 from bcsac.ingest.formats import write_mcap, write_parquet
 from bcsac.runner import map_shards
 from bcsac.synth.config import SynthConfig
@@ -45,7 +46,7 @@ def write_corpus(
     log (progress bars).
     """
     if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+        raise RequestError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     jobs = [(Path(out), cfg, fmt, i) for i in range(cfg.num_logs)]
     done = 0
 

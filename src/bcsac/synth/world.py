@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from bcsac.errors import ConfigError
 from bcsac.synth.config import SynthConfig
 from bcsac.synth.geometry import CurveSet, chain, reverse_chain, round_rect_sdf
 
@@ -91,9 +92,9 @@ class Layout:
 def layout_of(cfg: SynthConfig) -> Layout:
     """The :class:`Layout` a config describes."""
     if cfg.cross_roads not in (0, 1, 2):
-        raise ValueError(f"cross_roads must be 0, 1 or 2, got {cfg.cross_roads}")
+        raise ConfigError(f"cross_roads must be 0, 1 or 2, got {cfg.cross_roads}")
     if cfg.lanes_per_direction < 1:
-        raise ValueError("lanes_per_direction must be >= 1")
+        raise ConfigError("lanes_per_direction must be >= 1")
     return Layout(
         n_lanes=cfg.lanes_per_direction,
         lane_w=cfg.lane_width_m,

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
+from bcsac.errors import ConfigError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import action_bounds
 
@@ -69,7 +70,7 @@ class ActionGrid:
 
     def __post_init__(self) -> None:
         if self.num_steer < 2 or self.num_accel < 2:
-            raise ValueError("ActionGrid needs at least 2 bins per axis")
+            raise ConfigError("ActionGrid needs at least 2 bins per axis")
 
     @property
     def num_classes(self) -> int:

@@ -26,6 +26,7 @@ import torch
 
 from bcsac.config import from_mapping
 from bcsac.datasets.io import write_json_atomic
+from bcsac.errors import DataError, NotFoundError
 from bcsac.sim.config import ObservationConfig, SimConfig
 from bcsac.training.config import TrainConfig
 from bcsac.training.networks import Actor, BCNet
@@ -62,10 +63,10 @@ def read_run(run: Path | str) -> dict[str, Any]:
     """``RUN/run.json``; FileNotFoundError / ValueError name what is wrong."""
     path = Path(run) / RUN_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{run} is not a training run (no {RUN_FILE}); see bcsac train")
+        raise NotFoundError(f"{run} is not a training run (no {RUN_FILE}); see bcsac train")
     info = json.loads(path.read_text())
     if info.get("format") != RUN_FORMAT or int(info.get("version", 0)) > RUN_VERSION:
-        raise ValueError(f"{path} is not a run this bcsac reads")
+        raise DataError(f"{path} is not a run this bcsac reads")
     return dict(info)
 
 
@@ -73,7 +74,7 @@ def run_config(info: dict[str, Any]) -> TrainConfig:
     """The :class:`TrainConfig` recorded in a run's ``run.json`` (ValueError for a run trained
     on an observation layout this bcsac does not compute)."""
     if int(info.get("version", 0)) < 2 or "observation" not in info["config"]:
-        raise ValueError(
+        raise DataError(
             "this run was trained on observation layout 1 (bcsac before observation v2); "
             "this bcsac cannot drive it: train it again"
         )
@@ -136,7 +137,7 @@ def load_policy(
     cfg = run_config(info)
     path = checkpoint or latest_checkpoint(run)
     if path is None:
-        raise FileNotFoundError(f"{run} has no checkpoint yet")
+        raise NotFoundError(f"{run} has no checkpoint yet")
     state = load_checkpoint(path, device)
     net = policy_network(cfg).to(device)
     net.load_state_dict(state["policy"])

@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from bcsac.errors import RequestError
 from bcsac.sim.build import build_scenes, read_split, select_segments
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
@@ -100,7 +101,7 @@ class RolloutWorker:
         pool_reuse: int = 4,
     ) -> None:
         if num_envs < 1 or pool_segments < 1 or pool_reuse < 1:
-            raise ValueError("num_envs, pool_segments and pool_reuse must be at least 1")
+            raise RequestError("num_envs, pool_segments and pool_reuse must be at least 1")
         self.sim_cfg, self.reward_cfg = sim_cfg or SimConfig(), reward_cfg or RewardConfig()
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.num_envs, self.device = num_envs, torch.device(device)
@@ -108,7 +109,7 @@ class RolloutWorker:
         self.pool_segments, self.pool_reuse = pool_segments, pool_reuse
         self._arrays, self._actions, ids = read_split(ds, split, segment_ids)
         if not ids:
-            raise ValueError("a rollout worker needs at least one segment")
+            raise RequestError("a rollout worker needs at least one segment")
         self.segment_ids = ids
         self._gen = torch.Generator()
         self._gen.manual_seed(seed)

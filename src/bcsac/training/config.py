@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bcsac.config import from_mapping
+from bcsac.errors import ConfigError
 from bcsac.sim.config import ObservationConfig
 
 ALGOS = ("bc-sac", "sac", "bc")
@@ -41,11 +42,11 @@ class EncoderConfig:
 
     def __post_init__(self) -> None:
         if self.d_model < 1 or self.num_heads < 1 or self.d_model % self.num_heads:
-            raise ValueError(f"num_heads={self.num_heads} must divide d_model={self.d_model}")
+            raise ConfigError(f"num_heads={self.num_heads} must divide d_model={self.d_model}")
         if self.num_latents < 1 or self.num_cross_layers < 1 or self.num_self_layers < 0:
-            raise ValueError("num_latents and num_cross_layers must be >= 1, num_self_layers >= 0")
+            raise ConfigError("num_latents and num_cross_layers must be >= 1, num_self_layers >= 0")
         if self.mlp_ratio < 1 or not 0.0 <= self.dropout < 1.0:
-            raise ValueError("mlp_ratio must be >= 1 and dropout in [0, 1)")
+            raise ConfigError("mlp_ratio must be >= 1 and dropout in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -73,11 +74,11 @@ class NetworkConfig:
         if isinstance(self.hidden_sizes, list):
             object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
         if any(h < 1 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be positive, not {self.hidden_sizes}")
+            raise ConfigError(f"hidden_sizes must be positive, not {self.hidden_sizes}")
         if not self.log_std_min < self.log_std_max:
-            raise ValueError("log_std_min must be below log_std_max")
+            raise ConfigError("log_std_min must be below log_std_max")
         if not 0.0 < self.demo_clip_eps < 1.0:
-            raise ValueError(f"demo_clip_eps must be in (0, 1), not {self.demo_clip_eps}")
+            raise ConfigError(f"demo_clip_eps must be in (0, 1), not {self.demo_clip_eps}")
 
 
 @dataclass(frozen=True)
@@ -216,28 +217,28 @@ class TrainConfig:
         if isinstance(obs, dict):
             object.__setattr__(self, "observation", from_mapping(ObservationConfig, obs))
         if self.bc_action not in ("mean", "argmax", "sample"):
-            raise ValueError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
+            raise ConfigError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
         if self.keep_checkpoints < 0:
-            raise ValueError(f"keep_checkpoints must be >= 0, not {self.keep_checkpoints}")
+            raise ConfigError(f"keep_checkpoints must be >= 0, not {self.keep_checkpoints}")
         if self.pretrain_steps < 0 or self.critic_warmup_steps < 0:
-            raise ValueError("pretrain_steps and critic_warmup_steps must be >= 0")
+            raise ConfigError("pretrain_steps and critic_warmup_steps must be >= 0")
         if self.imitation_in_actor_step and self.algo != "bc-sac":
-            raise ValueError(
+            raise ConfigError(
                 f"imitation_in_actor_step is a bc-sac option, not one of {self.algo!r}"
             )
         if self.pretrain_steps and self.algo != "bc-sac":
-            raise ValueError(f"pretrain_steps is a bc-sac option, not one of {self.algo!r}")
+            raise ConfigError(f"pretrain_steps is a bc-sac option, not one of {self.algo!r}")
         if not 0.0 <= self.history_dropout <= 1.0:
-            raise ValueError(f"history_dropout must be in [0, 1], not {self.history_dropout}")
+            raise ConfigError(f"history_dropout must be in [0, 1], not {self.history_dropout}")
         self._check_demos()
         if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {', '.join(ALGOS)}, not {self.algo!r}")
+            raise ConfigError(f"algo must be one of {', '.join(ALGOS)}, not {self.algo!r}")
         if self.train_on not in TRAIN_BUCKETS:
-            raise ValueError(
+            raise ConfigError(
                 f"train_on must be one of {', '.join(TRAIN_BUCKETS)}, not {self.train_on!r}"
             )
         if self.engine not in ENGINES:
-            raise ValueError(f"engine must be local or ray, not {self.engine!r}")
+            raise ConfigError(f"engine must be local or ray, not {self.engine!r}")
         if (
             min(
                 self.steps,
@@ -251,16 +252,16 @@ class TrainConfig:
             )
             < 1
         ):
-            raise ValueError(
+            raise ConfigError(
                 "steps, batch sizes, il_every, envs_per_worker, rollout_steps, "
                 "checkpoint_every and log_every must be at least 1"
             )
         if self.num_workers < 0 or self.samples_per_insert <= 0 or not 0 < self.tau <= 1:
-            raise ValueError("num_workers >= 0, samples_per_insert > 0 and 0 < tau <= 1")
+            raise ConfigError("num_workers >= 0, samples_per_insert > 0 and 0 < tau <= 1")
 
     def _check_demos(self) -> None:
         if self.demo_passes < 1 or not 0.0 <= self.demo_perturb_fraction <= 1.0:
-            raise ValueError("demo_passes must be at least 1 and demo_perturb_fraction in [0, 1]")
+            raise ConfigError("demo_passes must be at least 1 and demo_perturb_fraction in [0, 1]")
         noise = (self.demo_noise_steer_rad, self.demo_noise_accel_mps2)
         if min(*noise, self.demo_noise_correlation_steps) < 0:
-            raise ValueError("demo noise scales and demo_noise_correlation_steps must be >= 0")
+            raise ConfigError("demo noise scales and demo_noise_correlation_steps must be >= 0")

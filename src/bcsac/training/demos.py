@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import torch
 
+from bcsac.errors import ConfigError, DataError, RequestError
 from bcsac.sim.build import build_scenes, read_split, select_segments
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
@@ -64,9 +65,9 @@ class DemoNoise:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.perturb_fraction <= 1.0:
-            raise ValueError(f"perturb_fraction must be in [0, 1], not {self.perturb_fraction}")
+            raise ConfigError(f"perturb_fraction must be in [0, 1], not {self.perturb_fraction}")
         if min(self.steer_rad, self.accel_mps2, self.correlation_steps) < 0:
-            raise ValueError("noise scales and correlation_steps must be >= 0")
+            raise ConfigError("noise scales and correlation_steps must be >= 0")
 
 
 def ou_noise(
@@ -255,7 +256,7 @@ class DemoWorker:
         noise: DemoNoise | None = None,
     ) -> None:
         if batch_segments < 1:
-            raise ValueError(f"batch_segments must be at least 1, not {batch_segments}")
+            raise RequestError(f"batch_segments must be at least 1, not {batch_segments}")
         self.sim_cfg, self.reward_cfg = sim_cfg or SimConfig(), reward_cfg or RewardConfig()
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.batch_segments, self.device = batch_segments, torch.device(device)
@@ -341,7 +342,7 @@ def _with_actions(ids: list[str], actions: pa.Table | None, where: str) -> list[
     have = set() if actions is None else set(pc.unique(actions["segment_id"]).to_pylist())
     kept = [s for s in ids if s in have]
     if not kept:
-        raise ValueError(f"no segment of {where} has inferred actions; run bcsac infer-actions")
+        raise DataError(f"no segment of {where} has inferred actions; run bcsac infer-actions")
     if len(kept) < len(ids):
         log.warning(
             "%d of %d demo segments have no inferred actions", len(ids) - len(kept), len(ids)

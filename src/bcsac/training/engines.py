@@ -36,6 +36,7 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import torch
 
+from bcsac.errors import RequestError
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.observations import Observation
 from bcsac.sim.pipeline import cpu_threads
@@ -466,7 +467,7 @@ def _init_ray(num_cpus: int) -> tuple[Any, bool]:
     try:
         import ray
     except ImportError as exc:  # pragma: no cover
-        raise RuntimeError("engine ray needs Ray: pip install 'bcsac[ray]'") from exc
+        raise RequestError("engine ray needs Ray: pip install 'bcsac[ray]'") from exc
     if ray.is_initialized():
         return ray, False
     if os.environ.get("RAY_ADDRESS"):
@@ -551,7 +552,7 @@ def make_pool(engine: str, specs: Sequence[WorkerSpec], in_process: bool = False
     """The pool of ``specs`` (one worker each): :class:`InlinePool` when ``in_process``, else
     :class:`ProcessPool` for engine local and :class:`RayPool` for engine ray."""
     if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     if not specs:
         raise ValueError("a worker pool needs at least one worker spec")
     if in_process:

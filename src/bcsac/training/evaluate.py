@@ -53,6 +53,7 @@ import pyarrow.parquet as pq
 import torch
 
 from bcsac.datasets.io import read_manifest, write_json_atomic
+from bcsac.errors import DataError, NotFoundError, RequestError
 from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import ObservationConfig, SimConfig
 from bcsac.sim.env import action_bounds
@@ -193,17 +194,17 @@ def slice_members(ds: Path | str, split: str, slices: Sequence[str]) -> dict[str
     ds = Path(ds)
     names = list(dict.fromkeys(slices))
     if not names:
-        raise ValueError("evaluate needs at least one slice (all, top1, top10, top50, ...)")
+        raise RequestError("evaluate needs at least one slice (all, top1, top10, top50, ...)")
     buckets = [n for n in names if n != "all"]
     if buckets and BUCKETS_TABLE not in read_manifest(ds).get("tables", {}):
-        raise ValueError(
+        raise DataError(
             f"slices {', '.join(buckets)} need difficulty buckets and {ds} has none: run "
             f"`bcsac bucket {ds}` first (after bcsac difficulty score), or evaluate on all only"
         )
     known = _bucket_names(ds) if buckets else set()
     unknown = [b for b in buckets if b not in known]
     if unknown:
-        raise ValueError(
+        raise RequestError(
             f"{ds} has no bucket {', '.join(map(repr, unknown))} "
             f"(buckets: {', '.join(sorted(known)) or 'none'})"
         )
@@ -338,15 +339,15 @@ def evaluate(
     cfg = run_config(info)
     ds = Path(ds if ds is not None else info["dataset"])
     if not ds.exists():
-        raise FileNotFoundError(f"dataset {ds} does not exist")
+        raise NotFoundError(f"dataset {ds} does not exist")
     if batch_size < 1:
-        raise ValueError(f"batch size must be at least 1, not {batch_size}")
+        raise RequestError(f"batch size must be at least 1, not {batch_size}")
     device = check_device(device)
     members = slice_members(ds, split, on)
     union = sorted({s for seg in members.values() for s in seg})
     checkpoint = latest_checkpoint(run)
     if checkpoint is None:
-        raise FileNotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
+        raise NotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
     episodes = _Episodes(SimConfig(agents=agents), cfg.observation)
     with cpu_threads(device):
         policy = load_policy(run, device, checkpoint=checkpoint)
@@ -387,10 +388,10 @@ def read_eval(run: Path | str, agents: str = "log") -> dict[str, Any]:
     path = Path(run) / name
     if not path.is_file():
         flag = "" if agents == "log" else f" --agents {agents}"
-        raise FileNotFoundError(
+        raise NotFoundError(
             f"{run} was never evaluated (no {name}): run bcsac evaluate {run}{flag}"
         )
     data = json.loads(path.read_text())
     if data.get("format") != EVAL_FORMAT or int(data.get("version", 0)) > EVAL_VERSION:
-        raise ValueError(f"{path} is not an evaluation this bcsac reads")
+        raise DataError(f"{path} is not an evaluation this bcsac reads")
     return dict(data)

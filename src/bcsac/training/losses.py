@@ -12,7 +12,6 @@ demonstrations); the critic regresses both heads on the soft Bellman target of t
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
@@ -34,14 +33,10 @@ __all__ = [
     "SacLosses",
     "sac_step_losses",
     "soft_q_target",
-    "tanh_gaussian_log_prob",
-    "tanh_gaussian_sample",
 ]
 
 TARGET_ENTROPY = -2.0
 """Default SAC target entropy: minus the action dimension."""
-
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class TransitionBatch(Protocol):
@@ -82,37 +77,6 @@ class SacLosses(NamedTuple):
     """(N,) log pi(a|s) of the sampled actions (detached, for :func:`alpha_loss`)."""
     policy_q: torch.Tensor
     """(N,) min(q1, q2)(s, a) of the sampled actions (detached, e.g. for the Q term's scale)."""
-
-
-def _log_prob_pre_tanh(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """(N,) log-density of the tanh of u, u (N, 2) pre-tanh; log(1 - tanh(u)^2) computed stably
-    as 2 (log 2 - u - softplus(-2u))."""
-    z = (u - mean) * torch.exp(-log_std)
-    gauss = -0.5 * z * z - log_std - _LOG_SQRT_2PI
-    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
-    return (gauss - log_det).sum(dim=-1)
-
-
-def tanh_gaussian_log_prob(
-    mean: torch.Tensor, log_std: torch.Tensor, unit_action: torch.Tensor, eps: float = 1e-6
-) -> torch.Tensor:
-    """(N,) log pi(a) of (N, 2) unit actions a under tanh(Normal(mean, exp(log_std))), all (N, 2).
-
-    a is clipped to [-1 + eps, 1 - eps] before u = atanh(a); then
-    log pi(a) = sum_d [log Normal(u_d; mean_d, std_d) - log(1 - tanh(u_d)^2)].
-    """
-    u = torch.atanh(unit_action.clamp(-1.0 + eps, 1.0 - eps))
-    return _log_prob_pre_tanh(mean, log_std, u)
-
-
-def tanh_gaussian_sample(
-    mean: torch.Tensor, log_std: torch.Tensor, generator: torch.Generator | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reparameterised (N, 2) unit actions tanh(mean + std * noise) and their (N,) log pi.
-    ``generator`` (on the device of ``mean``) makes the noise reproducible."""
-    noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-    u = mean + torch.exp(log_std) * noise
-    return torch.tanh(u), _log_prob_pre_tanh(mean, log_std, u)
 
 
 def soft_q_target(

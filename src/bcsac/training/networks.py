@@ -15,12 +15,13 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
+from bcsac.errors import RequestError
 from bcsac.sim.config import ObservationConfig
 from bcsac.sim.observations import Observation
 from bcsac.training.actions import ACTION_DIM, ActionGrid
 from bcsac.training.config import NetworkConfig
+from bcsac.training.distributions import tanh_gaussian_log_prob, tanh_gaussian_sample
 from bcsac.training.encoder import ObservationEncoder
-from bcsac.training.losses import tanh_gaussian_log_prob, tanh_gaussian_sample
 
 __all__ = ["Actor", "BCNet", "TwinCritic", "mlp", "polyak_update"]
 
@@ -149,7 +150,7 @@ class BCNet(nn.Module):
             every = self.grid.actions_of(torch.arange(self.grid.num_classes, device=logits.device))
             return logits.softmax(dim=-1) @ every.to(logits.dtype)
         else:
-            raise ValueError(f"BC action must be argmax, mean or sample, not {how!r}")
+            raise RequestError(f"BC action must be argmax, mean or sample, not {how!r}")
         return self.grid.actions_of(index, dtype=logits.dtype)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from bcsac.errors import RequestError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.observations import Observation
 from bcsac.sim.scene import Scene
@@ -62,7 +63,7 @@ class NetworkPolicy:
     def act(self, scene: Scene, t: int, ego: torch.Tensor, obs: Observation | None) -> torch.Tensor:
         """(B, 2) env actions for the observation at step ``t``."""
         if obs is None:
-            raise ValueError(f"{self.name} needs observations (run with with_obs=True)")
+            raise RequestError(f"{self.name} needs observations (run with with_obs=True)")
         with torch.inference_mode():
             x = obs.to(self._device())
             if isinstance(self.net, BCNet):

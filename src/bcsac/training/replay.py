@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from bcsac.errors import RequestError
 from bcsac.sim.config import ObservationConfig
 from bcsac.sim.observations import Observation, observation_shapes
 from bcsac.training.transitions import OBS_FIELDS, Transitions
@@ -88,7 +89,7 @@ class ReplayBuffer:
         store_next_obs: bool = True,
     ) -> None:
         if capacity < 1:
-            raise ValueError(f"capacity must be at least 1, not {capacity}")
+            raise RequestError(f"capacity must be at least 1, not {capacity}")
         self.capacity = capacity
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.device = torch.device(device)
@@ -200,9 +201,9 @@ class RateLimiter:
         error_buffer: float | None = None,
     ) -> None:
         if samples_per_insert <= 0:
-            raise ValueError(f"samples_per_insert must be positive, not {samples_per_insert}")
+            raise RequestError(f"samples_per_insert must be positive, not {samples_per_insert}")
         if min_size_to_sample < 1:
-            raise ValueError(f"min_size_to_sample must be at least 1, not {min_size_to_sample}")
+            raise RequestError(f"min_size_to_sample must be at least 1, not {min_size_to_sample}")
         self.samples_per_insert = float(samples_per_insert)
         self.min_size_to_sample = int(min_size_to_sample)
         default = max(0.1 * self.samples_per_insert * self.min_size_to_sample, samples_per_insert)
@@ -246,7 +247,7 @@ class RateLimiter:
         be refused (a driver that only waits on this limiter would stall)."""
         need = 0.5 * (self.samples_per_insert * insert_chunk + sample_batch)
         if self.error_buffer < need:
-            raise ValueError(
+            raise RequestError(
                 f"error_buffer {self.error_buffer:g} is too small for insert chunks of "
                 f"{insert_chunk} and sample batches of {sample_batch}: use at least {need:g}"
             )

@@ -36,6 +36,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from bcsac.datasets.io import write_json_atomic
+from bcsac.errors import DataError, RequestError
 from bcsac.sim.metrics import wilson_interval
 from bcsac.training.checkpoint import read_run, run_config
 from bcsac.training.evaluate import ACTION_NAMES, SLICES, read_eval
@@ -97,7 +98,7 @@ def group_runs(
     FileNotFoundError for a run without ``run.json`` or that evaluation; ValueError for a run
     given twice."""
     if len(set(map(str, runs))) != len(runs):
-        raise ValueError("a run is listed twice")
+        raise RequestError("a run is listed twice")
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for run in runs:
         cfg = run_config(read_run(run))
@@ -338,13 +339,13 @@ def report(runs: list[Path], out: Path, agents: str = "log") -> dict[str, Any]:
     the report (``{"rows": [...], ...}``, as in ``report.json``), from the evaluations with the
     other agents moving as ``agents`` (``log``, the paper's, or ``idm``: reactive)."""
     if not runs:
-        raise ValueError("report needs at least one evaluated run")
+        raise RequestError("report needs at least one evaluated run")
     groups = group_runs([Path(r) for r in runs], agents)
     rows = [row_stats(k, m) for k, m in groups.items()]
     first = next(iter(groups.values()))[0]["eval"]
     edges = first["actions"]["bins"]
     if any(m["eval"]["actions"]["bins"] != edges for ms in groups.values() for m in ms):
-        raise ValueError("the runs were evaluated with different action bins; re-evaluate them")
+        raise DataError("the runs were evaluated with different action bins; re-evaluate them")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     result = {

@@ -33,6 +33,7 @@ from typing import Any
 
 from bcsac.config import config_hash, to_dict
 from bcsac.datasets.io import read_manifest
+from bcsac.errors import AlreadyExistsError, DataError, NotFoundError, RequestError
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.pipeline import check_device, cpu_threads
 from bcsac.sim.selection import bucket_members, split_segment_ids
@@ -67,16 +68,16 @@ def training_segments(ds: Path, train_on: str) -> list[str]:
         else bucket_members(ds, "train", train_on)
     )
     if not ids:
-        raise ValueError(f"{ds}: bucket {train_on!r} of the train split is empty")
+        raise DataError(f"{ds}: bucket {train_on!r} of the train split is empty")
     return ids
 
 
 def _check_dataset(ds: Path, cfg: TrainConfig) -> dict[str, Any]:
     manifest = read_manifest(ds)
     if "actions" not in manifest.get("tables", {}):
-        raise FileNotFoundError(f"{ds} has no actions table; run bcsac infer-actions {ds} first")
+        raise NotFoundError(f"{ds} has no actions table; run bcsac infer-actions {ds} first")
     if cfg.train_on != "all" and "buckets" not in manifest.get("tables", {}):
-        raise FileNotFoundError(
+        raise NotFoundError(
             f"{ds} has no buckets table (--train-on {cfg.train_on}); run "
             f"bcsac difficulty label/train/score and bcsac bucket {ds} first"
         )
@@ -109,14 +110,14 @@ def _open_run(run: Path, ds: Path, cfg: TrainConfig, resume: bool) -> dict[str, 
     if (run / "run.json").is_file():
         info = read_run(run)
         if not resume:
-            raise FileExistsError(
+            raise AlreadyExistsError(
                 f"{run} already holds a run; pass --resume to continue it or choose another --out"
             )
         if (
             _identity(info["config"]) != _identity(want["config"])
             or info["dataset"] != want["dataset"]
         ):
-            raise ValueError(
+            raise RequestError(
                 f"{run} was started with another dataset or config; it cannot be "
                 "resumed with these (its config is in run.json; only "
                 f"{', '.join(RESUMABLE_CHANGES)} may change)"

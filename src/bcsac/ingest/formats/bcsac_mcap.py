@@ -29,6 +29,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from bcsac import __version__
+from bcsac.errors import RequestError
 from bcsac.ingest.errors import RejectedInput
 from bcsac.ingest.formats import _arrow, _common
 from bcsac.ingest.formats._mcap_schemas import (
@@ -170,7 +171,9 @@ def write_mcap(
     ``"zstd"``, ``"lz4"``, ``"none"``; ``shuffle_seed`` writes the messages in a random order.
     """
     if compression not in _COMPRESSION:
-        raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
+        raise RequestError(
+            f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}"
+        )
     messages = encode_messages(log)
     if shuffle_seed is not None:
         perm = np.random.default_rng(shuffle_seed).permutation(len(messages))

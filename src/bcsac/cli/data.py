@@ -1,0 +1,225 @@
+"""Data commands: ``synth``, ``ingest``, ``infer-actions``, ``validate`` and ``info``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from bcsac.cli import tables
+from bcsac.cli.app import app
+from bcsac.cli.common import (
+    JsonOpt,
+    SetOpt,
+    config_flag,
+    config_option,
+    console,
+    fail,
+    fields_epilog,
+    out_console,
+    print_json_or,
+    progress_bar,
+    resolve_config,
+    run_with_progress,
+)
+from bcsac.ingest.config import IngestConfig
+from bcsac.inverse_dynamics.config import InverseDynamicsConfig
+from bcsac.synth.config import SynthConfig
+
+WorkersOpt = Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")]
+EngineOpt = Annotated[str, typer.Option("--engine", help="local or ray.")]
+
+
+@app.command(epilog=fields_epilog(SynthConfig))
+def synth(
+    out: Annotated[Path, typer.Argument(help="Folder to write the logs into (created).")],
+    logs: Annotated[int | None, config_flag(SynthConfig, "num_logs", "--logs", "Logs.")] = None,
+    minutes: Annotated[
+        float | None,
+        config_flag(SynthConfig, "minutes", "--minutes", "Length of each log."),
+    ] = None,
+    fmt: Annotated[str, typer.Option("--format", help="mcap or parquet.")] = "mcap",
+    seed: Annotated[
+        int | None,
+        config_flag(SynthConfig, "seed", "--seed", "Same seed, same logs."),
+    ] = None,
+    rate_hz: Annotated[
+        float | None,
+        config_flag(SynthConfig, "rate_hz", "--rate-hz", "Native rate."),
+    ] = None,
+    hazards: Annotated[
+        float | None,
+        config_flag(
+            SynthConfig, "hazard_rate_per_min", "--hazard-rate", "Designed hazards per minute."
+        ),
+    ] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", "-j", min=1, help="Processes generating logs (same logs).")
+    ] = 1,
+    cfg_file: Annotated[Path | None, config_option("synth")] = None,
+    overrides: SetOpt = None,
+) -> None:
+    """Generate synthetic driving logs (roads, lights, traffic, rare hazards) in bcsac's formats.
+
+    Example:  bcsac synth logs/ --logs 8 --minutes 1 --format parquet --seed 3 --workers 2
+    """
+    from bcsac.synth.corpus import write_corpus
+
+    flags = {"num_logs": logs, "minutes": minutes, "seed": seed, "rate_hz": rate_hz}
+    flags["hazard_rate_per_min"] = hazards
+    cfg = resolve_config(SynthConfig, cfg_file, "synth", overrides, flags)
+    with progress_bar() as progress:
+        task = progress.add_task("synth", total=cfg.num_logs)
+        files = write_corpus(
+            out, cfg, fmt, lambda done, total: progress.update(task, completed=done), workers
+        )
+    console.print(f"wrote {len(files)} file(s) for {cfg.num_logs} log(s) under {out}")
+
+
+@app.command(epilog=fields_epilog(IngestConfig))
+def ingest(
+    logs: Annotated[
+        Path, typer.Argument(help="A log file or a folder tree of logs (any mix of formats).")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to create.")],
+    workers: WorkersOpt = 1,
+    engine: EngineOpt = "local",
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an existing dataset made differently.")
+    ] = False,
+    strict: Annotated[
+        bool, typer.Option("--strict", help="Exit 1 if any input is rejected.")
+    ] = False,
+    cfg_file: Annotated[Path | None, config_option("ingest")] = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Resample logs to 15 Hz, cut 10 s segments, split train/test by vehicle-day, write DS.
+
+    Formats are detected per file: bcsac MCAP, bcsac long Parquet, Argoverse 2 scenarios.
+    Bad inputs are listed with a reason and skipped. A killed run resumes; a rerun is a no-op.
+
+    Example:  bcsac ingest logs/ --out ds/ --workers 2
+    """
+    from bcsac.ingest.pipeline import ingest as run_ingest
+
+    if not logs.exists():
+        raise fail(f"{logs} does not exist")
+    cfg = resolve_config(IngestConfig, cfg_file, "ingest", overrides)
+    report = run_with_progress(
+        "ingest",
+        lambda on_progress: run_ingest(
+            logs,
+            out,
+            cfg,
+            workers=workers,
+            engine=engine,
+            overwrite=overwrite,
+            on_progress=on_progress,
+        ),
+    )
+    m = report.manifest
+    summary = {
+        "out": report.out,
+        "up_to_date": report.up_to_date,
+        "resumed_shards": report.resumed_shards,
+        "segments": {s: v["segments"] for s, v in m["splits"].items()},
+        "logs_read": m.get("logs_read", 0),
+        "rejects": m.get("rejects", []),
+    }
+    print_json_or(as_json, summary, lambda: tables.print_ingest_summary(summary))
+    if strict and summary["rejects"]:
+        raise typer.Exit(1)
+
+
+@app.command("infer-actions", epilog=fields_epilog(InverseDynamicsConfig))
+def infer_actions(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
+    mode: Annotated[
+        str | None,
+        config_flag(
+            InverseDynamicsConfig, "mode", "--mode", "smooth (whole-track fit) or per-step."
+        ),
+    ] = None,
+    agents: Annotated[
+        str | None,
+        config_flag(
+            InverseDynamicsConfig, "agents", "--agents", "ego, or vehicles (ego + every vehicle)."
+        ),
+    ] = None,
+    workers: WorkersOpt = 1,
+    engine: EngineOpt = "local",
+    cfg_file: Annotated[Path | None, config_option("infer_actions")] = None,
+    overrides: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Fit expert actions (steer, accel) of the kinematic bicycle to the logged agents of DS.
+
+    Writes DS/actions and a quality summary (corner residuals, open-loop replay drift) into the
+    manifest. A killed run resumes; a rerun with the same config is a no-op.
+
+    Example:  bcsac infer-actions ds/ --agents vehicles --workers 2
+    """
+    from bcsac.inverse_dynamics.pipeline import infer_actions as run_infer
+
+    flags = {"mode": mode, "agents": agents}
+    cfg = resolve_config(InverseDynamicsConfig, cfg_file, "infer_actions", overrides, flags)
+    report = run_with_progress(
+        "infer-actions",
+        lambda on_progress: run_infer(
+            ds, cfg, workers=workers, engine=engine, on_progress=on_progress
+        ),
+    )
+    summary = {
+        "ds": report.ds,
+        "up_to_date": report.up_to_date,
+        "resumed_shards": report.resumed_shards,
+        "rows": report.rows,
+        "quality": report.summary,
+    }
+    if as_json:
+        out_console.print_json(json.dumps(summary))
+        return
+    if report.up_to_date:
+        console.print(f"{report.ds} actions are up to date; nothing to do.")
+    tables.print_actions_quality(report.summary, f"infer-actions -> {report.ds}/actions")
+
+
+@app.command()
+def info(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder made by bcsac ingest.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Counts, durations, agents, tables and rejects of a dataset.
+
+    Example:  bcsac info ds/ --json
+    """
+    from bcsac.datasets.inspect import dataset_info
+
+    data = dataset_info(ds)
+    print_json_or(as_json, data, lambda: tables.print_dataset_info(data, ds))
+
+
+@app.command()
+def validate(
+    ds: Annotated[Path, typer.Argument(help="A dataset folder.")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Check schemas, checksums, NaNs, ego validity and split leakage; exit 1 on problems.
+
+    Example:  bcsac validate ds/
+    """
+    from bcsac.datasets.inspect import validate_dataset
+
+    problems = validate_dataset(ds)
+    if as_json:
+        out_console.print_json(json.dumps({"ok": not problems, "problems": problems}))
+    elif problems:
+        for p in problems:
+            out_console.print(f"[red]✗[/red] {p}")
+    else:
+        out_console.print(f"[green]✓[/green] {ds} is valid")
+    if problems:
+        raise typer.Exit(1)
