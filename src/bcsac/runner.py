@@ -47,9 +47,7 @@ def map_shards(
     on_done: Callable[[int, R], None] | None = None,
 ) -> list[R]:
     """Apply ``fn`` to every item; return results in item order."""
-    if engine not in ENGINES:
-        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
-    if engine == "ray":
+    if check_engine(engine) == "ray":
         return _map_ray(fn, items, workers, on_done)
     if workers <= 1 or len(items) <= 1:
         results = []
@@ -93,20 +91,34 @@ def _map_pool(
     return [out[i] for i in range(len(items))]
 
 
-def _map_ray(
-    fn: Callable[[T], R], items: Sequence[T], workers: int, on_done: Callable[[int, R], None] | None
-) -> list[R]:
+def check_engine(engine: str) -> str:
+    """``engine`` if it is one of :data:`ENGINES`, else :class:`~bcsac.errors.RequestError`."""
+    if engine not in ENGINES:
+        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    return engine
+
+
+def start_ray(num_cpus: int) -> tuple[Any, bool]:
+    """The ``ray`` module, initialised -> (ray, started here). Joins the cluster at
+    ``RAY_ADDRESS`` when set, else starts a local one with ``num_cpus`` CPUs; a Ray already
+    running is used as it is. Whoever started it (``started here``) shuts it down."""
     try:
         import ray
     except ImportError as exc:  # pragma: no cover
         raise RequestError("--engine ray needs Ray: pip install 'bcsac[ray]'") from exc
-    started_here = False
-    if not ray.is_initialized():
-        if os.environ.get("RAY_ADDRESS"):
-            ray.init(address=os.environ["RAY_ADDRESS"])
-        else:
-            ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
-            started_here = True
+    if ray.is_initialized():
+        return ray, False
+    if os.environ.get("RAY_ADDRESS"):
+        ray.init(address=os.environ["RAY_ADDRESS"])
+    else:
+        ray.init(num_cpus=max(num_cpus, 1), include_dashboard=False, log_to_driver=False)
+    return ray, True
+
+
+def _map_ray(
+    fn: Callable[[T], R], items: Sequence[T], workers: int, on_done: Callable[[int, R], None] | None
+) -> list[R]:
+    ray, started_here = start_ray(workers)
     try:
         remote: Any = ray.remote(num_cpus=1)(_ray_call)
         refs = {remote.remote(fn, item): i for i, item in enumerate(items)}

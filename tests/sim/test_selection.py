@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from bcsac.datasets.io import read_manifest, write_json_atomic, write_part_file
-from bcsac.sim.pipeline import check_device, check_policies, cpu_threads, plan_simulation
+from bcsac.device import check_device, cpu_threads
+from bcsac.sim.pipeline import check_policies, plan_simulation
 from bcsac.sim.selection import bucket_members, find_split, select_segments, split_segment_ids
 
 
@@ -82,7 +83,7 @@ def test_cpu_threads_are_restored(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_auto_device_is_cuda_only_with_a_gpu() -> None:
     import torch
 
-    from bcsac.sim.pipeline import check_device
+    from bcsac.device import check_device
 
     assert check_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
     assert check_device("cpu") == "cpu"

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from bcsac.device import cpu_threads
 from bcsac.sim.config import RewardConfig, SimConfig
 from bcsac.sim.observations import Observation
-from bcsac.sim.pipeline import cpu_threads
 from bcsac.sim.policies import ExpertPolicy
 from bcsac.sim.rollout import run_episodes
 from bcsac.training.collect import RolloutWorker

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bcsac.device import cpu_threads
 from bcsac.sim.metrics import wilson_interval
-from bcsac.sim.pipeline import cpu_threads
 from bcsac.training.evaluate import SLICES, evaluate, read_eval
 from bcsac.training.report import EVENTS, REPORT_FILES, cell, pooled, rate_cell, report, stat
 from tests.training.test_evaluate import add_buckets, make_run

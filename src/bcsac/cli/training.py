@@ -138,7 +138,7 @@ def evaluate_cmd(
 
     Example:  bcsac evaluate runs/a --on top1,top10,all --json
     """
-    from bcsac.sim.pipeline import check_device
+    from bcsac.device import check_device
     from bcsac.training.evaluate import evaluate
 
     mode = resolve_config(SimConfig, None, "sim", None, {"agents": agents}).agents

@@ -1,23 +1,21 @@
 """What ``bcsac simulate`` and ``bcsac render`` run: check the request against the dataset, then
 simulate a split batch by batch (:func:`simulate`) or one segment into a picture
-(:func:`render_segment`). Every bad request raises ValueError (or FileNotFoundError for a missing
-dataset) with a message meant for the user, before any scene is built."""
+(:func:`render_segment`). Every bad request raises a :class:`bcsac.errors.UserError` with a
+message meant for the user, before any scene is built."""
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pyarrow.compute as pc
-import torch
 
 from bcsac.datasets.api import read_table
 from bcsac.datasets.io import read_manifest
+from bcsac.device import check_device, cpu_threads
 from bcsac.errors import DataError, NotFoundError, RequestError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.policies import POLICIES, make_policy
@@ -26,54 +24,7 @@ from bcsac.sim.selection import check_segments, find_split, select_segments
 
 log = logging.getLogger(__name__)
 
-THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
-"""When one of these is set, the simulator leaves torch's CPU thread count alone."""
 IMAGE_SUFFIXES = (".png", ".gif")
-
-
-def check_device(device: str) -> str:
-    """``device`` if torch can use it (``auto``: cuda when a GPU is present, else cpu); ValueError
-    for an unknown one or CUDA without a GPU."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        kind = torch.device(device).type
-    except RuntimeError as exc:
-        raise RequestError(f"unknown device {device!r}; use cpu or cuda") from exc
-    if kind == "cuda" and not torch.cuda.is_available():
-        raise RequestError(
-            f"device {device!r} asked for, but torch sees no CUDA GPU "
-            f"(torch {torch.__version__}, CUDA build {torch.version.cuda}); use cpu"
-        )
-    if kind not in ("cpu", "cuda"):
-        raise RequestError(f"unsupported device {device!r}; use cpu or cuda")
-    return device
-
-
-@contextlib.contextmanager
-def cpu_threads(device: str, threads: int | None = None) -> Iterator[int]:
-    """Run torch's CPU ops with ``threads`` threads while inside (restored after).
-
-    Default on the CPU: 1 thread, unless OMP_NUM_THREADS or MKL_NUM_THREADS is set. The simulator
-    steps many small tensors, where extra threads cost more in handoffs than they give (and on a
-    busy machine much more): see docs/simulator.md.
-    """
-    before = torch.get_num_threads()
-    wanted = threads
-    if (
-        wanted is None
-        and torch.device(device).type == "cpu"
-        and not any(v in os.environ for v in THREAD_ENV)
-    ):
-        wanted = 1
-    if wanted is not None and wanted < 1:
-        raise RequestError(f"threads must be at least 1, not {wanted}")
-    if wanted is not None:
-        torch.set_num_threads(wanted)
-    try:
-        yield torch.get_num_threads()
-    finally:
-        torch.set_num_threads(before)
 
 
 def require_actions(ds: Path | str, split: str, segment_ids: Sequence[str]) -> None:

@@ -12,7 +12,7 @@ after ``pool_reuse * pool_segments`` env-episodes.
 Episodes run for the segment's T steps; a segment ending by time is a truncation (terminal False).
 Rows of :meth:`RolloutWorker.run` are step-major: row ``i * num_envs + b`` is step i of env b.
 
-On the CPU, step with one torch thread (:func:`bcsac.sim.pipeline.cpu_threads`): the simulator's
+On the CPU, step with one torch thread (:func:`bcsac.device.cpu_threads`): the simulator's
 tensors are small and extra threads cost more than they give, far more on a busy machine.
 """
 

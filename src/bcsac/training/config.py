@@ -13,11 +13,11 @@ from typing import Any
 
 from bcsac.config import from_mapping
 from bcsac.errors import ConfigError
+from bcsac.runner import ENGINES
 from bcsac.sim.config import ObservationConfig
 
 ALGOS = ("bc-sac", "sac", "bc")
 TRAIN_BUCKETS = ("all", "top1", "top10", "top50")
-ENGINES = ("local", "ray")
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,12 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import torch
 
-from bcsac.errors import RequestError
+from bcsac.device import cpu_threads
+from bcsac.runner import check_engine, start_ray
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.observations import Observation
-from bcsac.sim.pipeline import cpu_threads
 from bcsac.training.collect import EpisodeStats, RolloutWorker
-from bcsac.training.config import ENGINES, NetworkConfig
+from bcsac.training.config import NetworkConfig
 from bcsac.training.networks import Actor
 from bcsac.training.transitions import Transitions
 
@@ -462,28 +462,13 @@ class ProcessPool(_PoolBase):
 # ------------------------------------------------------------------------------ Ray
 
 
-def _init_ray(num_cpus: int) -> tuple[Any, bool]:
-    """The ray module, initialised like :mod:`bcsac.runner` does -> (ray, started here)."""
-    try:
-        import ray
-    except ImportError as exc:  # pragma: no cover
-        raise RequestError("engine ray needs Ray: pip install 'bcsac[ray]'") from exc
-    if ray.is_initialized():
-        return ray, False
-    if os.environ.get("RAY_ADDRESS"):
-        ray.init(address=os.environ["RAY_ADDRESS"])
-    else:
-        ray.init(num_cpus=max(num_cpus, 1), include_dashboard=False, log_to_driver=False)
-    return ray, True
-
-
 class RayPool(_PoolBase):
     """One ``ray.remote(num_cpus=1)`` :class:`RolloutActor` per spec. Ray is started when it is
     not running (on ``RAY_ADDRESS`` when set) and shut down on :meth:`close` only then."""
 
     def __init__(self, specs: Sequence[WorkerSpec]) -> None:
         start = time.perf_counter()
-        self._ray, self._started_ray = _init_ray(len(specs))
+        self._ray, self._started_ray = start_ray(len(specs))
         self._num_workers = len(specs)
         self._refs: list[Any] = []
         self.actors: list[Any] = []
@@ -551,8 +536,7 @@ class RayPool(_PoolBase):
 def make_pool(engine: str, specs: Sequence[WorkerSpec], in_process: bool = False) -> WorkerPool:
     """The pool of ``specs`` (one worker each): :class:`InlinePool` when ``in_process``, else
     :class:`ProcessPool` for engine local and :class:`RayPool` for engine ray."""
-    if engine not in ENGINES:
-        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    check_engine(engine)
     if not specs:
         raise ValueError("a worker pool needs at least one worker spec")
     if in_process:

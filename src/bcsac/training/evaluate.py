@@ -53,13 +53,13 @@ import pyarrow.parquet as pq
 import torch
 
 from bcsac.datasets.io import read_manifest, write_json_atomic
+from bcsac.device import check_device, cpu_threads
 from bcsac.errors import DataError, NotFoundError, RequestError
 from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import ObservationConfig, SimConfig
 from bcsac.sim.env import action_bounds
 from bcsac.sim.metrics import EpisodeMetrics, summarize
 from bcsac.sim.observations import Observation
-from bcsac.sim.pipeline import check_device, cpu_threads
 from bcsac.sim.policies import Policy
 from bcsac.sim.rollout import concat_episodes, log_episode, run_episodes
 from bcsac.sim.scene import Scene

@@ -33,9 +33,9 @@ from typing import Any
 
 from bcsac.config import config_hash, to_dict
 from bcsac.datasets.io import read_manifest
+from bcsac.device import check_device, cpu_threads
 from bcsac.errors import AlreadyExistsError, DataError, NotFoundError, RequestError
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
-from bcsac.sim.pipeline import check_device, cpu_threads
 from bcsac.sim.selection import bucket_members, split_segment_ids
 from bcsac.training.checkpoint import (
     latest_checkpoint,
