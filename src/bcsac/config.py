@@ -36,8 +36,10 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def config_hash(cfg: Any) -> str:
-    """SHA-256 (first 16 hex digits) of the canonical JSON of ``cfg``; stable across runs."""
-    text = json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"))
+    """SHA-256 (first 16 hex digits) of the canonical JSON of ``cfg`` (a config dataclass, or
+    a plain mapping such as one stage's share of a config); stable across runs."""
+    data = cfg if isinstance(cfg, dict) else to_dict(cfg)
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -52,12 +54,26 @@ def _parse_bool(name: str, text: str) -> bool:
         raise ConfigError(f"{name} must be true or false, not {text!r}") from None
 
 
-def _coerce(cls: type, name: str, value: Any) -> Any:
+def _default(f: dataclasses.Field[Any]) -> Any:
+    """A field's default value (from its default factory when it has one)."""
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return f.default
+
+
+def _field(cls: type, name: str) -> dataclasses.Field[Any]:
+    """Field ``name`` of config ``cls``; ConfigError naming the known fields if it has none."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     if name not in fields:
         known = ", ".join(sorted(fields))
         raise ConfigError(f"{cls.__name__} has no field {name!r}; known fields: {known}")
-    current_default = fields[name].default
+    return fields[name]
+
+
+def _coerce(cls: type, name: str, value: Any) -> Any:
+    current_default = _default(_field(cls, name))
+    if dataclasses.is_dataclass(current_default) and isinstance(value, dict):
+        return from_mapping(type(current_default), value)  # a nested table
     if isinstance(current_default, bool) and isinstance(value, str):
         return _parse_bool(name, value)
     if isinstance(value, str) and not isinstance(current_default, str):
@@ -77,31 +93,46 @@ def from_mapping(cls: type[C], data: dict[str, Any]) -> C:
 
 
 def load(cls: type[C], path: Path | None, table: str | None = None) -> C:
-    """Read ``cls`` from a TOML file (optionally one ``[table]``); defaults if ``path`` is None."""
+    """Read ``cls`` from a TOML file (optionally one ``[table]``); defaults if ``path`` is None.
+
+    A field of ``cls`` that is itself a config starts from the file's top-level table of the
+    same name, when there is one, and its nested table (``[table.field]``) wins over that field
+    by field: one ``[sim]`` table serves ``bcsac simulate`` and ``bcsac train`` alike."""
     if path is None:
         return cls()
     if not Path(path).is_file():
         raise NotFoundError(f"config file {path} does not exist")
     try:
-        data = tomllib.loads(Path(path).read_text())
+        doc = tomllib.loads(Path(path).read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
-    if table is not None:
-        data = data.get(table, {})
+    if table is None:
+        return from_mapping(cls, doc)
+    data = dict(doc.get(table, {}))
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        shared = doc.get(f.name) if f.name != table else None
+        if isinstance(shared, dict) and dataclasses.is_dataclass(_default(f)):
+            data[f.name] = {**shared, **data.get(f.name, {})}
     return from_mapping(cls, data)
 
 
 def replace_from(cfg: C, overrides: list[str] | None) -> C:
-    """Apply ``["field=value", ...]`` overrides to a config dataclass."""
-    if not overrides:
-        return cfg
-    changes: dict[str, Any] = {}
-    for item in overrides:
+    """Apply ``["field=value", ...]`` overrides to a config dataclass, in order. A dotted field
+    (``reward.collision_weight=2``, ``network.encoder.d_model=64``) sets a nested config's."""
+    for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not of the form field=value")
-        key, value = item.split("=", 1)
-        changes[key.strip()] = _coerce(type(cfg), key.strip(), value.strip())
-    return dataclasses.replace(cfg, **changes)  # type: ignore[type-var]
+        key, value = (part.strip() for part in item.split("=", 1))
+        head, _, rest = key.partition(".")
+        if rest:
+            _field(type(cfg), head)
+            if not dataclasses.is_dataclass(getattr(cfg, head)):
+                raise ConfigError(f"{key!r}: {type(cfg).__name__}.{head} has no fields")
+            new = replace_from(getattr(cfg, head), [f"{rest}={value}"])
+        else:
+            new = _coerce(type(cfg), key, value)
+        cfg = dataclasses.replace(cfg, **{head: new})  # type: ignore[type-var]
+    return cfg
 
 
 def resolve(

@@ -82,4 +82,8 @@ def test_import_labels_win(hazard_ds: Path, tmp_path: Path) -> None:
 
 def test_difficulty_help_lists_the_config() -> None:
     result = runner.invoke(app, ["difficulty", "label", "--help"])
-    assert result.exit_code == 0 and "planner" in result.stdout and "near_miss_m" in result.stdout
+    assert (
+        result.exit_code == 0
+        and "planner" in result.stdout
+        and "label_near_miss_m" in result.stdout
+    )

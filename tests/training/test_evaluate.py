@@ -34,6 +34,7 @@ from bcsac.training.checkpoint import (
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
 from bcsac.training.evaluate import (
     ACTION_BINS,
+    ACTION_NAMES,
     EVAL_FILE,
     ActionRecorder,
     ActionTally,
@@ -285,3 +286,25 @@ def test_a_run_of_observation_layout_1_is_refused(sim_ds: Path, tmp_path: Path) 
     (run / "run.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match="observation layout 1"):
         evaluate(run, on=("all",))
+
+
+def test_evaluate_simulates_as_the_run_was_trained(bucketed_ds: Path, tmp_path: Path) -> None:
+    """The run's SimConfig (not the default) drives evaluation and the policy's action bounds:
+    a run trained among reactive agents with a softer braking bound is evaluated so, unless
+    --agents says otherwise."""
+    sim = SimConfig(agents="idm", min_accel_mps2=-3.0)
+    cfg = TrainConfig(algo="bc", network=TINY_NET, sim=sim)
+    run = tmp_path / "run"
+    write_run(
+        run, {"dataset": str(bucketed_ds), "config": to_dict(cfg), "status": "done", "step": 0}
+    )
+    save_checkpoint(run, 0, {"policy": policy_network(cfg).state_dict()})
+    assert run_config(read_run(run)).sim == sim
+    assert load_policy(run, "cpu").sim_cfg == sim
+    result = evaluate(run, on=("all",), batch_size=2)
+    assert result["agents"] == "idm" and (run / "eval-idm.json").is_file()
+    assert not (run / "eval.json").exists()
+    accel_edges = result["actions"]["bins"][ACTION_NAMES[1]]
+    assert accel_edges[0] == -3.0 and accel_edges[-1] == sim.max_accel_mps2
+    assert evaluate(run, on=("all",), batch_size=2, agents="log")["agents"] == "log"
+    assert (run / "eval.json").is_file()

@@ -18,11 +18,12 @@ from typer.testing import CliRunner
 
 from bcsac.cli import app
 from bcsac.sim.build import load_scenes
+from bcsac.sim.config import RewardConfig, SimConfig
 from bcsac.training.checkpoint import latest_checkpoint, load_checkpoint, load_policy, read_run
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
 from bcsac.training.demos import DemoWorker, demo_transitions
 from bcsac.training.metrics import read_metrics
-from bcsac.training.trainer import _fill_demos, _Loop, train, training_segments
+from bcsac.training.trainer import _fill_demos, _Loop, _specs, train, training_segments
 
 TINY_NET = NetworkConfig(
     hidden_sizes=(16,), encoder=EncoderConfig(d_model=8, num_latents=2, num_heads=1)
@@ -128,6 +129,20 @@ def test_demo_replay_passes_and_perturbation(sim_ds: Path) -> None:
         replace(SMOKE, demo_perturb_fraction=1.5)
     with pytest.raises(ValueError, match="demo noise"):
         replace(SMOKE, demo_noise_accel_mps2=-1.0)
+
+
+def test_rollouts_and_demos_use_the_runs_sim_and_reward(sim_ds: Path) -> None:
+    """The run's nested sim and reward configs reach the rollout workers and the demo replay:
+    with a progress term the expert's moving steps earn a positive reward, which the paper's
+    reward (penalties only) never gives."""
+    ids = training_segments(sim_ds, "all")
+    plain = replace(SMOKE, demo_passes=1, demo_perturb_fraction=0.0)
+    cfg = replace(plain, reward=RewardConfig(progress_weight=1.0), sim=SimConfig(near_miss_m=2.0))
+    (spec, *_) = _specs(sim_ds, ids, cfg, 0, cfg.observation)
+    assert spec.sim_cfg == cfg.sim and spec.reward_cfg == cfg.reward
+    default = _fill_demos(sim_ds, ids, plain, plain.observation).state_dict()["data"]["reward"]
+    progress = _fill_demos(sim_ds, ids, cfg, cfg.observation).state_dict()["data"]["reward"]
+    assert float(default.max()) <= 0.0 < float(progress.max())
 
 
 def test_a_run_folder_is_not_overwritten(sim_ds: Path, tmp_path: Path) -> None:

@@ -55,8 +55,12 @@ def fields_epilog(cls: type) -> str:
     docs = config.field_docs(cls)
     lines = ["Config fields (--set NAME=VALUE, or the TOML table):\n\n"]
     for f in dataclasses.fields(cls):
-        lines.append(f"{f.name} = {f.default!r}: {docs.get(f.name, '')}\n\n")
-    return "".join(lines)
+        if f.default_factory is not dataclasses.MISSING:  # a nested config
+            where = f"(a table of its own: [{f.name}], or --set {f.name}.FIELD=VALUE)"
+            lines.append(f"{f.name} {where}: {docs.get(f.name, '')}\n\n")
+        else:
+            lines.append(f"{f.name} = {f.default!r}: {docs.get(f.name, '')}\n\n")
+    return "".join(lines).replace("[", "\\[")  # rich markup would eat [table] names
 
 
 def resolve_config(

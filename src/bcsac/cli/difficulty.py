@@ -63,7 +63,7 @@ def difficulty_label(
 
     Writes table difficulty_labels (label, source, collision, near_miss) for both splits.
 
-    Example:  bcsac difficulty label ds/ --planner idm --set near_miss_m=0.5
+    Example:  bcsac difficulty label ds/ --planner idm --set label_near_miss_m=0.5
     """
     from bcsac.difficulty.pipeline import label
 

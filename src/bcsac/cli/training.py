@@ -26,7 +26,6 @@ from bcsac.cli.common import (
     run_with_progress,
 )
 from bcsac.cli.sim import AgentsOpt
-from bcsac.sim.config import SimConfig
 from bcsac.training.config import TrainConfig
 
 TrainConfigOpt = Annotated[Path | None, config_option("train")]
@@ -141,13 +140,12 @@ def evaluate_cmd(
     from bcsac.device import check_device
     from bcsac.training.evaluate import evaluate
 
-    mode = resolve_config(SimConfig, None, "sim", None, {"agents": agents}).agents
     slices = tuple(s.strip() for s in on.split(",") if s.strip())
     dev = check_device(device)
     result = run_with_progress(
         "evaluate",
         lambda on_progress: evaluate(
-            run, on=slices, split=split, ds=ds, device=dev, on_progress=on_progress, agents=mode
+            run, on=slices, split=split, ds=ds, device=dev, on_progress=on_progress, agents=agents
         ),
     )
     print_json_or(as_json, result, lambda: tables.print_eval(result, run))

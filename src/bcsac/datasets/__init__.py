@@ -1,6 +1,6 @@
 """The dataset folder: manifest, part files, and the numpy API over them."""
 
 from bcsac.datasets.api import SegmentArrays, load_segments, read_table
-from bcsac.datasets.io import read_manifest
+from bcsac.datasets.io import IngestInfo, read_manifest
 
-__all__ = ["SegmentArrays", "load_segments", "read_table", "read_manifest"]
+__all__ = ["IngestInfo", "SegmentArrays", "load_segments", "read_table", "read_manifest"]

@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from bcsac.datasets.io import read_manifest
+from bcsac.datasets.io import IngestInfo, read_manifest
 from bcsac.errors import DataError
 from bcsac.schema import DATASET_TABLES, AgentType, LightState, MapFeatureType, enum_names
 
@@ -207,13 +207,13 @@ def load_segments(ds: Path | str, split: str = "train") -> SegmentArrays:
     """Every segment of ``split`` in ``ds`` as padded numpy arrays (see :class:`SegmentArrays`)."""
     ds = Path(ds)
     manifest = read_manifest(ds)
-    cfg = manifest["stages"]["ingest"]["config"]
+    ingest = IngestInfo.from_manifest(manifest)
     seg = read_table(ds, "segments", split).sort_by("segment_id")
     seg_id = seg["segment_id"].to_numpy(zero_copy_only=False).astype(str)
     if seg_id.size > 1 and (seg_id[1:] == seg_id[:-1]).any():
         raise DataError(f"{ds} split {split!r} repeats segment ids; run bcsac validate {ds}")
-    n_t = int(cfg["num_steps"])
-    agents = _agents(ds, split, seg_id, int(cfg["max_agents"]) + 1, n_t)
+    n_t = ingest.num_steps
+    agents = _agents(ds, split, seg_id, ingest.max_agents + 1, n_t)
     counts = _list_lengths(seg["route_x_m"])
     entry_seg, pos, width = _ragged_to_padded(np.arange(seg_id.shape[0]), counts, seg_id.shape[0])
     route = np.zeros((seg_id.shape[0], width, 2))
@@ -224,7 +224,7 @@ def load_segments(ds: Path | str, split: str = "train") -> SegmentArrays:
     return SegmentArrays(
         segment_id=seg_id,
         t0_ns=seg["t0_ns"].to_numpy(),
-        dt_s=1.0 / float(cfg["rate_hz"]),
+        dt_s=ingest.dt_s,
         **agents,
         **_map(ds, split, seg_id),
         route_xy=route,

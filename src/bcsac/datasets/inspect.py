@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from bcsac.datasets.io import read_manifest, schema_version, sha256_file
+from bcsac.datasets.io import IngestInfo, read_manifest, schema_version, sha256_file
 from bcsac.schema import DATASET_TABLES
 
 SPLITS = ("train", "test")
@@ -20,8 +20,7 @@ def dataset_info(ds: Path | str) -> dict[str, Any]:
     """Counts, durations, agents and rejects of a dataset, as a JSON-ready dict."""
     ds = Path(ds)
     manifest = read_manifest(ds)
-    cfg = manifest["stages"]["ingest"]["config"]
-    seg_s = (int(cfg["num_steps"]) - 1) / float(cfg["rate_hz"])
+    seg_s = IngestInfo.from_manifest(manifest).segment_s
     splits: dict[str, Any] = {}
     for split in SPLITS:
         files = [
@@ -194,7 +193,7 @@ def _check_actions(
     stage = manifest.get("stages", {}).get("infer_actions")
     if stage is None:
         return ["actions table without a stages.infer_actions entry in the manifest"]
-    n_t = int(manifest["stages"]["ingest"]["config"]["num_steps"])
+    n_t = IngestInfo.from_manifest(manifest).num_steps
     return [
         p
         for split, path in _files(ds, manifest, "actions")
@@ -205,7 +204,7 @@ def _check_actions(
 def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
     """File by file, so memory stays bounded by the largest part file."""
     problems = []
-    n_t = int(manifest["stages"]["ingest"]["config"]["num_steps"])
+    n_t = IngestInfo.from_manifest(manifest).num_steps
     for _, path in _files(ds, manifest, "agents"):
         problems += _check_agents_file(path, n_t)
     for _, path in _files(ds, manifest, "map"):

@@ -1,20 +1,29 @@
-"""File-level IO of a dataset folder: part files, checksums, atomic publishing, the manifest."""
+"""File-level IO of a dataset folder: part files, checksums, atomic writes, the manifest.
+
+Two atomic primitives: :func:`write_atomic` replaces one file (temporary file in the same folder,
+then ``os.replace``), and :class:`Swap` replaces a folder together with the manifest (the last
+steps of :mod:`bcsac.datasets.stage`'s publish). :func:`read_manifest` first undoes a swap that
+was killed before its commit, so a reader always sees a complete dataset.
+"""
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from bcsac.errors import NotFoundError
+from bcsac.errors import DataError, NotFoundError
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
@@ -70,15 +79,140 @@ def write_parts(
     ]
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and an atomic rename."""
+def write_atomic(path: Path | str, write: Callable[[IO[bytes]], object]) -> Path:
+    """Create ``path`` (and its folder) with ``write(file)`` through a temporary file in the same
+    folder and ``os.replace``: a reader, or a kill, sees the old file or the complete new one.
+
+    ``write`` gets a binary file: ``lambda f: torch.save(obj, f)``, ``lambda f: fig.savefig(f,
+    format="png")``, ``lambda f: f.write(data)``. Returns ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
-def read_manifest(ds: Path) -> dict[str, Any]:
-    """Parse ``ds/manifest.json``; raises FileNotFoundError with a clear message if absent."""
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON (indented, one trailing newline) to ``path`` with :func:`write_atomic`."""
+    text = json.dumps(data, indent=2, sort_keys=False) + "\n"
+    write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def dataset_staging(out: Path) -> Path:
+    """Where ``bcsac ingest`` builds the dataset ``out``: ``<out>.partial`` beside it."""
+    return out.with_name(out.name + ".partial")
+
+
+def table_staging(ds: Path, table: str) -> Path:
+    """Where a later stage builds ``table`` of ``ds``: ``DS/.<table>.partial``."""
+    return ds / f".{table}.partial"
+
+
+@contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``folder``; the kernel drops it when the holder dies."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+@dataclass(frozen=True)
+class Swap:
+    """Replace the folder ``target`` by ``new`` and commit the new manifest.
+
+    Steps, under a lock on ``target``'s parent: ``target`` -> ``aside`` (or an empty ``aside``
+    when there is no ``target``), ``new`` -> ``target``, then the commit: the staged manifest
+    ``ready`` leaves its place (renamed onto ``DS/manifest.json``, or moved along with ``new``).
+    Then ``leftover`` and ``aside`` are deleted. Until the commit, :meth:`settle` puts the old
+    folder back; after it, it deletes what is left.
+    """
+
+    new: Path
+    target: Path
+    ready: Path
+    """The staged manifest: present until the commit."""
+    leftover: Path | None = None
+    """The staging folder, deleted after the commit."""
+
+    @property
+    def aside(self) -> Path:
+        return self.target.with_name(f".{self.target.name}.old")
+
+    def run(self, commit: Callable[[], None] | None = None) -> None:
+        with _locked(self.target.parent):
+            self._set_aside()
+            self._move_in()
+            if commit is not None:
+                commit()
+        self.tidy()
+
+    def _set_aside(self) -> None:
+        if self.aside.exists():
+            raise DataError(f"{self.aside} exists: another bcsac run is publishing here")
+        if self.target.exists():
+            os.replace(self.target, self.aside)
+        else:
+            self.aside.mkdir()
+
+    def _move_in(self) -> None:
+        os.replace(self.new, self.target)
+
+    def settle(self) -> None:
+        """Put the old folder back if this swap was killed before its commit; after the commit,
+        finish its cleanup."""
+        with _locked(self.target.parent):
+            pending = self.aside.exists() and self.ready.is_file()
+            if pending:
+                if not self.new.exists() and self.target.exists():
+                    os.replace(self.target, self.new)
+                if any(self.aside.iterdir()):
+                    os.replace(self.aside, self.target)
+                else:
+                    self.aside.rmdir()
+        if not pending and self.aside.exists():
+            self.tidy()
+
+    def tidy(self) -> None:
+        if self.leftover is not None:
+            shutil.rmtree(self.leftover, ignore_errors=True)
+        shutil.rmtree(self.aside, ignore_errors=True)
+
+
+def dataset_swap(out: Path) -> Swap:
+    """The swap that publishes ``<out>.partial`` as ``out`` (ingest)."""
+    staging = dataset_staging(out)
+    return Swap(staging, out, staging / MANIFEST)
+
+
+def table_swap(ds: Path, table: str) -> Swap:
+    """The swap that publishes ``DS/.<table>.partial/<table>`` as ``DS/<table>``."""
+    staging = table_staging(ds, table)
+    return Swap(staging / table, ds / table, staging / MANIFEST, staging)
+
+
+def recover(ds: Path | str) -> None:
+    """Settle every swap of ``ds`` (as a dataset, and of its tables) that a kill interrupted."""
+    ds = Path(ds)
+    swaps = [dataset_swap(ds.absolute())]
+    if ds.is_dir():
+        swaps += [table_swap(ds, p.name[1 : -len(".old")]) for p in ds.glob(".*.old")]
+    for swap in swaps:
+        if swap.aside.exists():
+            swap.settle()
+
+
+def read_manifest(ds: Path | str) -> dict[str, Any]:
+    """Parse ``ds/manifest.json`` (after :func:`recover`); raises NotFoundError if absent."""
+    recover(ds)
     path = Path(ds) / MANIFEST
     if not path.is_file():
         raise NotFoundError(f"{ds} is not a bcsac dataset: {MANIFEST} not found")
@@ -86,24 +220,40 @@ def read_manifest(ds: Path) -> dict[str, Any]:
     return data
 
 
-def publish_dir(
-    staging: Path, target: Path, before_cleanup: Callable[[], None] | None = None
-) -> None:
-    """Move a finished ``staging`` folder to ``target``, replacing any old one atomically enough.
+@dataclass(frozen=True)
+class IngestInfo:
+    """What later stages read of the ingest that made a dataset (``stages.ingest``)."""
 
-    The old folder (if any) is renamed aside first, the new one renamed in, then
-    ``before_cleanup()`` runs (a stage rewrites the manifest there), then the old is removed, so
-    ``target`` is always either the complete old or the complete new folder.
-    """
-    old = None
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(target, old)
-    os.replace(staging, target)
-    if before_cleanup is not None:
-        before_cleanup()
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    config_hash: str
+    num_steps: int
+    """K, states per segment."""
+    rate_hz: float
+    max_agents: int
+    """Agents per segment besides the ego."""
+    max_rows_per_file: int
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def segment_s(self) -> float:
+        """Length of a segment, s."""
+        return (self.num_steps - 1) / self.rate_hz
+
+    @classmethod
+    def from_manifest(cls, manifest: dict[str, Any]) -> IngestInfo:
+        ingest = manifest.get("stages", {}).get("ingest")
+        if ingest is None:
+            raise DataError("the manifest has no stages.ingest entry; run bcsac ingest")
+        cfg = ingest["config"]
+        return cls(
+            config_hash=str(ingest["config_hash"]),
+            num_steps=int(cfg["num_steps"]),
+            rate_hz=float(cfg["rate_hz"]),
+            max_agents=int(cfg["max_agents"]),
+            max_rows_per_file=int(cfg["max_rows_per_file"]),
+        )
 
 
 def schema_text(schema: pa.Schema) -> str:

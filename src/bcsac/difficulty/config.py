@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, fields
 from typing import Any
 
-from bcsac.config import to_dict
+from bcsac.config import config_hash, to_dict
 from bcsac.errors import ConfigError
 
 PLANNERS = ("idm", "const-vel")
@@ -28,13 +26,14 @@ class DifficultyConfig:
     label_on_collision: bool = True
     """A segment where the planner collides is hard (label 1)."""
     label_on_near_miss: bool = True
-    """A segment where the planner comes closer than ``near_miss_m`` to another box is hard."""
-    near_miss_m: float = 0.3
+    """A segment where the planner comes closer than ``label_near_miss_m`` to another box is
+    hard."""
+    label_near_miss_m: float = 0.3
     """Near-miss distance in m for the labels (given to the simulator as its
-    ``SimConfig.near_miss_m``). 0.3 m rather than the simulator's 1 m: with 1 m about a fifth of
-    hazard-rich segments are hard for IDM (which passes close to traffic in normal driving), and
-    a Top1 bucket can then be at most 1 / 0.21 = 4.8x richer in hard segments than All; see
-    docs/difficulty.md."""
+    ``SimConfig.near_miss_m`` while labelling). 0.3 m rather than the simulator's 1 m: with
+    1 m about a fifth of hazard-rich segments are hard for IDM (which passes close to traffic
+    in normal driving), and a Top1 bucket can then be at most 1 / 0.21 = 4.8x richer in hard
+    segments than All; see docs/difficulty.md."""
     batch_size: int = 256
     """Segments simulated at once when labelling."""
     time_stride: int = 5
@@ -95,11 +94,11 @@ class DifficultyConfig:
 
     def stage_hash(self, stage: str) -> str:
         """SHA-256 (16 hex digits) of :meth:`stage_config`."""
-        return dict_hash(self.stage_config(stage))
+        return config_hash(self.stage_config(stage))
 
 
 STAGE_FIELDS: dict[str, tuple[str, ...]] = {
-    "label": ("planner", "label_on_collision", "label_on_near_miss", "near_miss_m", "device"),
+    "label": ("planner", "label_on_collision", "label_on_near_miss", "label_near_miss_m", "device"),
     "features": ("time_stride", "ttc_cap_s", "gap_cap_m", "ahead_m", "path_conflict_m"),
     "train": (
         "hidden_sizes",
@@ -117,12 +116,6 @@ STAGE_FIELDS: dict[str, tuple[str, ...]] = {
 """Which fields each stage's config hash covers (``train`` also covers ``features``)."""
 
 
-def dict_hash(data: Any) -> str:
-    """SHA-256 (first 16 hex digits) of canonical JSON, like :func:`bcsac.config.config_hash`."""
-    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 def feature_config(data: dict[str, Any]) -> DifficultyConfig:
     """A config whose feature fields come from ``data`` (e.g. a saved model's config)."""
     names = {f.name for f in fields(DifficultyConfig)}
@@ -131,4 +124,4 @@ def feature_config(data: dict[str, Any]) -> DifficultyConfig:
     )
 
 
-__all__ = ["PLANNERS", "STAGE_FIELDS", "DifficultyConfig", "dict_hash", "feature_config"]
+__all__ = ["PLANNERS", "STAGE_FIELDS", "DifficultyConfig", "feature_config"]

@@ -26,7 +26,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from bcsac.datasets.api import SegmentArrays
-from bcsac.datasets.io import read_manifest
+from bcsac.datasets.io import IngestInfo, read_manifest
 from bcsac.difficulty.config import DifficultyConfig
 from bcsac.errors import DataError, NotFoundError
 from bcsac.runner import map_shards
@@ -711,7 +711,7 @@ def shard_jobs(ds: Path | str, split: str, cfg: DifficultyConfig | None = None) 
     """One job per ingest shard (``part-<shard>-<k>.parquet`` files) of the split."""
     ds = Path(ds)
     manifest = read_manifest(ds)
-    ingest = manifest["stages"]["ingest"]["config"]
+    ingest = IngestInfo.from_manifest(manifest)
     files = _split_files(manifest, "agents", split)
     seg_files = _split_files(manifest, "segments", split)
     prefixes = list(dict.fromkeys(_shard_prefix(f) for f in files))
@@ -720,8 +720,8 @@ def shard_jobs(ds: Path | str, split: str, cfg: DifficultyConfig | None = None) 
             ds=ds,
             agents_files=tuple(f for f in files if _shard_prefix(f) == prefix),
             segments_files=tuple(f for f in seg_files if _shard_prefix(f) == prefix),
-            num_steps=int(ingest["num_steps"]),
-            dt_s=1.0 / float(ingest["rate_hz"]),
+            num_steps=ingest.num_steps,
+            dt_s=ingest.dt_s,
             cfg=cfg or DifficultyConfig(),
         )
         for prefix in prefixes

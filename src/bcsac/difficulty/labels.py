@@ -1,8 +1,8 @@
 """Difficulty labels: re-simulate every segment with a reference planner, or import a user's file.
 
 A planner label is 1 when the planner, driving the ego in log playback (every other agent replays
-its log), collides (``label_on_collision``) or comes closer than ``near_miss_m`` to another box
-(``label_on_near_miss``; a collision is a near miss too) at some step. Imported labels win over
+its log), collides (``label_on_collision``) or comes closer than ``label_near_miss_m`` to another
+box (``label_on_near_miss``; a collision is a near miss too) at some step. Imported labels win over
 planner labels for the segments both have.
 """
 
@@ -70,7 +70,7 @@ def label_segments(
 
     ``on_progress(done_segments, total_segments)`` after each batch."""
     cfg = cfg or DifficultyConfig()
-    sim_cfg = SimConfig(near_miss_m=cfg.near_miss_m)
+    sim_cfg = SimConfig(near_miss_m=cfg.label_near_miss_m)
     policy = make_policy(cfg.planner)
     total = split_size(ds, split)
     ids: list[str] = []

@@ -14,8 +14,6 @@ import copy
 import hashlib
 import io
 import logging
-import os
-import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from bcsac.datasets.io import write_atomic
 from bcsac.difficulty.config import DifficultyConfig
 from bcsac.difficulty.evaluate import binary_metrics
 from bcsac.errors import DataError, NotFoundError
@@ -281,11 +280,7 @@ def save_model(path: Path | str, model: DifficultyModel) -> str:
     buf = io.BytesIO()
     torch.save(bundle, buf)
     data = buf.getvalue()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_atomic(path, lambda f: f.write(data))
     return hashlib.sha256(data).hexdigest()
 
 

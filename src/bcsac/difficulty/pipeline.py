@@ -9,9 +9,9 @@ else:
 - :func:`bucket` -> table ``buckets`` (both splits), ``DS/plots/buckets.png``, stage ``bucket``,
   ``quality.buckets``.
 
-A table is written into ``DS/.<table>.partial/`` and moved into place with
-:func:`bcsac.datasets.io.publish_dir`, the manifest rewritten in between, so a reader sees the
-complete old or the complete new table. Every stage records its config, the config's hash and
+A table is written into ``DS/.<table>.partial/`` and moved into place together with the new
+manifest by :func:`bcsac.datasets.stage.publish_table`, so a reader sees the complete old or the
+complete new table. Every stage records its config, the config's hash and
 one hash of its inputs (the part files it read, by checksum); rerun with the same inputs and
 config it does nothing. The manifest holds no timestamps.
 """
@@ -19,11 +19,7 @@ config it does nothing. The manifest holds no timestamps.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
-import os
-import shutil
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -32,17 +28,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from bcsac.config import config_hash
+from bcsac.datasets import stage
 from bcsac.datasets.api import read_table
 from bcsac.datasets.io import (
-    MANIFEST,
-    part_dir,
-    publish_dir,
+    IngestInfo,
     read_manifest,
-    schema_text,
     schema_version,
     sha256_file,
-    write_json_atomic,
-    write_parts,
+    table_staging,
+    write_atomic,
 )
 from bcsac.difficulty.buckets import (
     ALL,
@@ -55,7 +50,7 @@ from bcsac.difficulty.buckets import (
     plot_buckets,
     thresholds,
 )
-from bcsac.difficulty.config import DifficultyConfig, dict_hash, feature_config
+from bcsac.difficulty.config import DifficultyConfig, feature_config
 from bcsac.difficulty.evaluate import binary_metrics
 from bcsac.difficulty.features import FEATURE_NAMES, segment_features, shard_jobs
 from bcsac.difficulty.labels import import_labels, label_array, label_segments, merge_labels
@@ -98,19 +93,7 @@ def inputs_record(manifest: dict[str, Any], tables: tuple[str, ...]) -> dict[str
 
 
 def _stage_entry(config: dict[str, Any], inputs: dict[str, Any], **extra: Any) -> dict[str, Any]:
-    return {"config": config, "config_hash": dict_hash(config), "inputs": inputs, **extra}
-
-
-def _up_to_date(
-    ds: Path, manifest: dict[str, Any], stage: str, entry: dict[str, Any], table: str | None
-) -> bool:
-    """The manifest's stage entry equals ``entry`` and the stage's table files are present."""
-    if manifest.get("stages", {}).get(stage) != json.loads(json.dumps(entry)):
-        return False
-    if table is None:
-        return True
-    listed = manifest.get("tables", {}).get(table)
-    return listed is not None and all((ds / f["path"]).is_file() for f in listed["files"])
+    return {"config": config, "config_hash": config_hash(config), "inputs": inputs, **extra}
 
 
 def _require(manifest: dict[str, Any], ds: Path, table: str, hint: str) -> None:
@@ -134,50 +117,23 @@ def publish_table(
     table: str,
     schema: pa.Schema,
     per_split: dict[str, pa.Table],
-    stage: str,
+    stage_name: str,
     entry: dict[str, Any],
     quality: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write ``per_split`` tables as ``DS/<table>/split=<s>/part-00000-NNN.parquet`` through a
     staging folder, record the table, the stage entry and ``quality`` (``{key: block}``) in the
     manifest, and move the table into place; returns the new manifest."""
-    staging = ds / f".{table}.partial"
-    if staging.exists():
-        shutil.rmtree(staging)
     manifest = read_manifest(ds)
-    max_rows = int(manifest["stages"]["ingest"]["config"]["max_rows_per_file"])
+    max_rows = IngestInfo.from_manifest(manifest).max_rows_per_file
+    staging = stage.prepare_staging(table_staging(ds, table), None)
     files = []
     for split, rows in per_split.items():
         rows = rows.cast(schema).replace_schema_metadata(schema.metadata)
-        for rec in write_parts(rows, part_dir(staging, table, split), "part-00000", max_rows):
-            rel = Path(rec["path"]).relative_to(staging).as_posix()
-            files.append(
-                {"path": rel, "split": split, **{k: rec[k] for k in ("rows", "bytes", "sha256")}}
-            )
-    out = json.loads(json.dumps(manifest))
-    out["tables"][table] = {
-        "stage": stage,
-        "schema_version": schema_version(schema),
-        "schema": schema_text(schema),
-        "rows": {s: int(t.num_rows) for s, t in per_split.items()},
-        "files": files,
-    }
-    out.setdefault("stages", {})[stage] = entry
-    for key, block in (quality or {}).items():
-        out.setdefault("quality", {})[key] = block
-    (staging / table).mkdir(parents=True, exist_ok=True)
-    publish_dir(staging / table, ds / table, lambda: write_json_atomic(ds / MANIFEST, out))
-    shutil.rmtree(staging, ignore_errors=True)
-    return out
-
-
-def _update_manifest(
-    ds: Path, stage: str, entry: dict[str, Any], quality: dict[str, Any]
-) -> dict[str, Any]:
-    out = read_manifest(ds)
-    out.setdefault("stages", {})[stage] = entry
-    out.setdefault("quality", {}).update(quality)
-    write_json_atomic(ds / MANIFEST, json.loads(json.dumps(out)))
+        files += stage.write_table_parts(staging, table, split, rows, "part-00000", max_rows)
+    tables = {table: stage.table_entry(stage_name, schema, files, per_split)}
+    out = stage.with_stage(manifest, stage_name, entry, tables=tables, quality=quality)
+    stage.publish_table(ds, table, out)
     return out
 
 
@@ -245,7 +201,7 @@ def label(
             "sha256": sha256_file(Path(import_path)),
         }
     entry = _stage_entry(cfg.stage_config("label"), inputs)
-    if _up_to_date(ds, manifest, STAGE_LABEL, entry, LABELS_TABLE):
+    if stage.up_to_date(ds, manifest, STAGE_LABEL, entry, (LABELS_TABLE,)):
         log.info("%s difficulty labels are up to date; nothing to do", ds)
         return {"up_to_date": True, "splits": manifest["quality"][LABELS_TABLE]}
     splits = _splits(manifest)
@@ -293,7 +249,7 @@ def features(
     ds, manifest = _dataset(ds)
     _require(manifest, ds, "agents", "bcsac ingest")
     entry = _features_entry(manifest, cfg)
-    if _up_to_date(ds, manifest, STAGE_FEATURES, entry, FEATURES_TABLE):
+    if stage.up_to_date(ds, manifest, STAGE_FEATURES, entry, (FEATURES_TABLE,)):
         return {"up_to_date": True, "rows": manifest["tables"][FEATURES_TABLE]["rows"]}
     splits = _splits(manifest)
     shards = {s: len(shard_jobs(ds, s, cfg)) for s in splits}
@@ -374,7 +330,7 @@ def train(
     model_file = ds / MODEL_PATH
     stored = manifest.get("stages", {}).get(STAGE_TRAIN, {})
     if (
-        {k: stored.get(k) for k in entry} == json.loads(json.dumps(entry))
+        stage.up_to_date(ds, manifest, STAGE_TRAIN, entry)
         and model_file.is_file()
         and sha256_file(model_file) == stored.get("model", {}).get("sha256")
     ):
@@ -393,7 +349,7 @@ def train(
     model.metrics = metrics
     sha = save_model(model_file, model)
     entry["model"] = {"path": MODEL_PATH, "sha256": sha, "model_id": model.model_id}
-    _update_manifest(ds, STAGE_TRAIN, entry, {"difficulty": metrics})
+    stage.update_manifest(ds, STAGE_TRAIN, entry, {"difficulty": metrics})
     log.info("difficulty model %s: validation ROC-AUC %s", model.model_id, metrics["roc_auc"])
     return metrics
 
@@ -446,7 +402,7 @@ def score(
     feature_cfg = feature_config(model.config)
     config = {"model_id": model.model_id, "features": feature_cfg.stage_config("features")}
     entry = _stage_entry(config, inputs_record(manifest, FEATURE_TABLES))
-    if _up_to_date(ds, manifest, STAGE_SCORE, entry, SCORES_TABLE):
+    if stage.up_to_date(ds, manifest, STAGE_SCORE, entry, (SCORES_TABLE,)):
         log.info("%s difficulty scores are up to date; nothing to do", ds)
         return {
             "up_to_date": True,
@@ -533,7 +489,8 @@ def bucket(
     thr = thresholds(ref, tops)
     config = {"tops": sorted(float(t) for t in thr), **record}
     entry = _stage_entry(config, inputs_record(manifest, (SCORES_TABLE,)))
-    if _up_to_date(ds, manifest, STAGE_BUCKET, entry, BUCKETS_TABLE) and (ds / PLOT_PATH).is_file():
+    fresh = stage.up_to_date(ds, manifest, STAGE_BUCKET, entry, (BUCKETS_TABLE,))
+    if fresh and (ds / PLOT_PATH).is_file():
         log.info("%s buckets are up to date; nothing to do", ds)
         return list(manifest["quality"]["buckets"]["summary"])
     per_split = {
@@ -574,11 +531,7 @@ def _save_plot(
         lab = label_array(labels[split], ids) if split in labels else np.full(len(ids), -1)
         per_split[split] = SplitScores(s, percentile_of(s, ref), lab)
     fig = plot_buckets(ref, thr, per_split)
-    path = ds / PLOT_PATH
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, path)
+    write_atomic(ds / PLOT_PATH, lambda f: fig.savefig(f, format="png", dpi=100))
 
 
 __all__ = [

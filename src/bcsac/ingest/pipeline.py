@@ -6,16 +6,15 @@ work in between is :func:`bcsac.ingest.tables.segment_log`, a pure function.
 
 A run writes into ``<DS>.partial`` next to the target and renames it into place when every shard is
 done. Each finished shard leaves a marker there, so a killed run resumes where it stopped; a rerun
-on the same inputs and config finds the published dataset up to date and does nothing.
+on the same inputs and config finds the published dataset up to date and does nothing (the
+protocol: :mod:`bcsac.datasets.stage`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import logging
-import shutil
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,15 +31,21 @@ from bcsac.config import config_hash, to_dict
 from bcsac.datasets.io import (
     FORMAT_VERSION,
     MANIFEST,
-    part_dir,
-    publish_dir,
+    dataset_staging,
     read_manifest,
-    schema_text,
-    schema_version,
+    recover,
     sha256_file,
-    write_json_atomic,
     write_part_file,
-    write_parts,
+)
+from bcsac.datasets.stage import (
+    prepare_staging,
+    publish_dataset,
+    read_marker,
+    remove_unlisted_parts,
+    table_entry,
+    up_to_date,
+    write_marker,
+    write_table_parts,
 )
 from bcsac.errors import AlreadyExistsError
 from bcsac.ingest.config import IngestConfig
@@ -175,17 +180,11 @@ def process_shard(
     shard: Shard, *, root: Path, staging: Path, cfg: IngestConfig, cfg_hash: str
 ) -> ShardResult:
     """Segment every unit of a shard and write its part files into ``staging`` (the worker job)."""
-    marker = staging / "_shards" / f"{shard.index:05d}.json"
     key = shard_key(shard, cfg_hash)
-    if marker.is_file():
-        data = json.loads(marker.read_text())
-        if data.get("key") == key:
-            return ShardResult(**{**data, "resumed": True})
+    reused = read_marker(staging, f"{shard.index:05d}", key)
+    if reused is not None:
+        return ShardResult(**reused, resumed=True)
     prefix = f"part-{shard.index:05d}"
-    for table in INGEST_TABLES:
-        for split in SPLITS:
-            for stale in part_dir(staging, table, split).glob(f"{prefix}-*.parquet"):
-                stale.unlink()
     per_split: dict[str, dict[str, list[pa.Table]]] = {
         s: {t: [] for t in INGEST_TABLES} for s in SPLITS
     }
@@ -211,7 +210,7 @@ def process_shard(
         for p in u.paths
     ]
     result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs, seen)
-    _write_marker(staging, result)
+    write_marker(staging, f"{shard.index:05d}", result)
     return result
 
 
@@ -225,9 +224,8 @@ def _write_shard(
             if not tables[name]:
                 continue
             table = pa.concat_tables(tables[name]).replace_schema_metadata(schema.metadata)
-            for rec in write_parts(table, part_dir(staging, name, split), prefix, max_rows):
-                rec["path"] = Path(rec["path"]).relative_to(staging).as_posix()
-                files.append({"table": name, "split": split, **rec})
+            parts = write_table_parts(staging, name, split, table, prefix, max_rows)
+            files += [{"table": name, **rec} for rec in parts]
         counts[split] = sum(t.num_rows for t in tables["segments"])
     return files, counts
 
@@ -251,11 +249,12 @@ def ingest(
     """
     cfg = cfg or IngestConfig()
     root, out = Path(root).resolve(), Path(out)
+    recover(out)
     units, found_rejects = _discover_outside(root, out)
     cfg_hash = config_hash(cfg)
     if (out / MANIFEST).is_file():
         manifest = read_manifest(out)
-        if _up_to_date(manifest, units, found_rejects, root, cfg_hash):
+        if _up_to_date(out, manifest, units, found_rejects, root, cfg_hash):
             log.info("%s is up to date with %s; nothing to do", out, root)
             return IngestReport(str(out), True, manifest)
     if out.exists() and not overwrite:
@@ -263,7 +262,7 @@ def ingest(
             f"{out} already exists and was made from other inputs or another config; "
             "pass --overwrite to replace it"
         )
-    staging = _prepare_staging(out, root, cfg_hash)
+    staging = prepare_staging(dataset_staging(out), {"config_hash": cfg_hash, "root": str(root)})
     shards = plan_shards(units, cfg.shard_target_bytes)
     total = sum(s.size_bytes for s in shards)
     done = [0]
@@ -278,19 +277,16 @@ def ingest(
     job = partial(process_shard, root=root, staging=staging, cfg=cfg, cfg_hash=cfg_hash)
     results = map_shards(job, shards, workers=workers, engine=engine, on_done=_done)
     results = _drop_repeated_logs(staging, results)
-    _remove_unlisted_parts(staging, results)
+    remove_unlisted_parts(staging, INGEST_TABLES, [f for r in results for f in r.files])
     manifest = build_manifest(cfg, cfg_hash, results, [r.__dict__ for r in found_rejects])
-    shutil.rmtree(staging / "_shards", ignore_errors=True)
-    (staging / "_staging.json").unlink(missing_ok=True)
-    write_json_atomic(staging / MANIFEST, manifest)
-    publish_dir(staging, out)
+    publish_dataset(out, manifest)
     return IngestReport(str(out), False, manifest, sum(r.resumed for r in results))
 
 
 def _discover_outside(root: Path, out: Path) -> tuple[list[InputUnit], list[Reject]]:
     """discover(root), minus anything inside the dataset being written (``out`` may sit in root)."""
     units, rejects = discover(root)
-    own = [out.resolve(), out.resolve().with_name(out.name + ".partial")]
+    own = [out.resolve(), dataset_staging(out.resolve())]
 
     def mine(path: Path) -> bool:
         return any(path == o or o in path.parents for o in own)
@@ -330,50 +326,21 @@ def _drop_repeated_logs(staging: Path, results: list[ShardResult]) -> list[Shard
         ]
         logs = {k: v for k, v in r.log_ids.items() if k not in repeated}
         new = dataclasses.replace(r, files=files, segments=counts, rejects=rejects, log_ids=logs)
-        _write_marker(staging, new)  # the rewritten parts stay valid if this run is killed now
+        # the rewritten parts stay valid if this run is killed now
+        write_marker(staging, f"{new.index:05d}", new)
         out.append(new)
     return out
 
 
-def _write_marker(staging: Path, result: ShardResult) -> None:
-    marker = staging / "_shards" / f"{result.index:05d}.json"
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(marker, {k: v for k, v in result.__dict__.items() if k != "resumed"})
-
-
-def _remove_unlisted_parts(staging: Path, results: list[ShardResult]) -> None:
-    """Delete part files in staging that no shard of this run wrote (left by an earlier plan)."""
-    listed = {f["path"] for r in results for f in r.files}
-    for table in INGEST_TABLES:
-        for path in (staging / table).rglob("*.parquet"):
-            if path.relative_to(staging).as_posix() not in listed:
-                path.unlink()
-
-
-def _prepare_staging(out: Path, root: Path, cfg_hash: str) -> Path:
-    """The ``<out>.partial`` folder, kept for resume if it was made by the same config and root."""
-    staging = out.with_name(out.name + ".partial")
-    stamp = {"config_hash": cfg_hash, "root": str(root)}
-    stamp_path = staging / "_staging.json"
-    if staging.exists():
-        same = stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp
-        if not same:
-            shutil.rmtree(staging)
-        else:
-            log.info("resuming the interrupted run in %s", staging)
-    staging.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(stamp_path, stamp)
-    return staging
-
-
 def _up_to_date(
+    out: Path,
     manifest: dict[str, Any],
     units: list[InputUnit],
     found_rejects: list[Reject],
     root: Path,
     cfg_hash: str,
 ) -> bool:
-    if manifest.get("stages", {}).get("ingest", {}).get("config_hash") != cfg_hash:
+    if not up_to_date(out, manifest, "ingest", {"config_hash": cfg_hash}):
         return False
     paths = sorted(_rel(p, root) for u in units for p in u.paths)
     recorded = {s["path"]: s for s in manifest.get("sources", [])}
@@ -398,22 +365,11 @@ def build_manifest(
     found_rejects: list[dict[str, str]],
 ) -> dict[str, Any]:
     """The dataset manifest of a finished ingest (deterministic: no timestamps)."""
-    tables: dict[str, Any] = {}
-    for name, schema in INGEST_TABLES.items():
-        files = [
-            {k: f[k] for k in ("path", "split", "rows", "bytes", "sha256")}
-            for r in results
-            for f in r.files
-            if f["table"] == name
-        ]
-        rows = {s: sum(f["rows"] for f in files if f["split"] == s) for s in SPLITS}
-        tables[name] = {
-            "stage": "ingest",
-            "schema_version": schema_version(schema),
-            "schema": schema_text(schema),
-            "rows": rows,
-            "files": files,
-        }
+    files = [f for r in results for f in r.files]
+    tables = {
+        name: table_entry("ingest", schema, [f for f in files if f["table"] == name], SPLITS)
+        for name, schema in INGEST_TABLES.items()
+    }
     rejects = found_rejects + [rej for r in results for rej in r.rejects]
     return {
         "format": "bcsac-dataset",

@@ -25,17 +25,17 @@ class InverseDynamicsConfig:
     agents: str = "ego"
     """ego: fit the logging vehicle only; vehicles: the ego and every agent of type VEHICLE.
     Pedestrians and cyclists are never fitted with the car model."""
-    wheelbase_fraction: float = 0.6
+    wheelbase_fraction: float = BicycleParams.wheelbase_fraction
     """Wheelbase as a fraction of the box length."""
-    rear_fraction: float = 0.5
+    rear_fraction: float = BicycleParams.rear_fraction
     """Rear axle to box centre, as a fraction of the wheelbase."""
-    max_steer_rad: float = 0.6
+    max_steer_rad: float = BicycleParams.max_steer_rad
     """Bound on the front tire angle magnitude, rad."""
-    min_accel_mps2: float = -8.0
+    min_accel_mps2: float = BicycleParams.min_accel_mps2
     """Lower bound on acceleration, m/s^2."""
-    max_accel_mps2: float = 4.0
+    max_accel_mps2: float = BicycleParams.max_accel_mps2
     """Upper bound on acceleration, m/s^2."""
-    reverse: bool = False
+    reverse: bool = BicycleParams.reverse
     """Fit with a bicycle that may drive backwards. False (default) fits the simulator's model,
     whose speed never goes below 0, so fitted actions replay in the simulator as fitted; set it
     for logs of reversing vehicles (their actions then do not replay in the simulator)."""

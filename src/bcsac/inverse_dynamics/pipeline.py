@@ -9,7 +9,8 @@ Shards are the ``agents`` part files the manifest lists. :func:`process_shard` r
 
 A killed run resumes from its markers; a rerun with the same config on the same agents files does
 nothing; another config replaces the table. A shard whose file is corrupt is a reject (listed in
-the summary) and the others are still fitted; ``DS/actions`` is never half-written.
+the summary) and the others are still fitted; ``DS/actions`` is never half-written (the protocol:
+:mod:`bcsac.datasets.stage`).
 
 Which agents: ``agents="ego"`` fits the logging vehicle; ``"vehicles"`` also every agent of type
 ``vehicle``. Pedestrians, cyclists and ``other`` objects are never fitted with the car model.
@@ -18,9 +19,7 @@ Which agents: ``agents="ego"`` fits the logging vehicle; ``"vehicles"`` also eve
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
-import shutil
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,28 +33,29 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from bcsac.config import config_hash, to_dict
-from bcsac.datasets.io import (
-    MANIFEST,
-    part_dir,
-    publish_dir,
-    read_manifest,
-    schema_text,
-    schema_version,
-    write_json_atomic,
-    write_parts,
+from bcsac.datasets.io import IngestInfo, read_manifest, schema_version, table_staging
+from bcsac.datasets.stage import (
+    prepare_staging,
+    publish_table,
+    read_marker,
+    remove_unlisted_parts,
+    table_entry,
+    up_to_date,
+    with_stage,
+    write_marker,
+    write_table_parts,
 )
 from bcsac.errors import NotFoundError, RequestError
 from bcsac.inverse_dynamics.config import InverseDynamicsConfig
 from bcsac.inverse_dynamics.fit import TrackFit, fit_in_batches
 from bcsac.inverse_dynamics.quality import empty_quality, merge, shard_quality, summarise
 from bcsac.inverse_dynamics.tracks import make_tracks
-from bcsac.runner import ENGINES, map_shards
+from bcsac.runner import check_engine, map_shards
 from bcsac.schema import ACTIONS_SCHEMA, AgentType, enum_names
 
 log = logging.getLogger(__name__)
 STAGE = "infer_actions"
 TABLE = "actions"
-STAGING = ".actions.partial"
 VEHICLE = enum_names(AgentType)[AgentType.VEHICLE]
 AGENT_COLUMNS = [
     "segment_id",
@@ -274,34 +274,12 @@ def fit_agents(agents: pa.Table, ctx: StageContext) -> tuple[pa.Table, dict[str,
     return table, shard_quality(arrays, skipped, ctx.groups)
 
 
-def _marker(ctx: StageContext, shard: Shard) -> Path:
-    return ctx.staging / "_shards" / f"{shard.name}.json"
-
-
-def _reuse(marker: Path, key: str, staging: Path) -> ShardResult | None:
-    """The marker's result if it is for this key and its files are still in staging."""
-    if not marker.is_file():
-        return None
-    data = json.loads(marker.read_text())
-    if data.get("key") != key:
-        return None
-    for f in data["files"]:
-        path = staging / f["path"]
-        if not path.is_file() or path.stat().st_size != f["bytes"]:
-            return None
-    return ShardResult(**{**data, "resumed": True})
-
-
 def process_shard(shard: Shard, *, ctx: StageContext) -> ShardResult:
     """Fit one shard and write its actions part files and marker into staging (the worker job)."""
     key = shard_key(shard, ctx)
-    marker = _marker(ctx, shard)
-    reused = _reuse(marker, key, ctx.staging)
+    reused = read_marker(ctx.staging, shard.name, key)
     if reused is not None:
-        return reused
-    out_dir = part_dir(ctx.staging, TABLE, shard.split)
-    for stale in out_dir.glob(f"{shard.prefix}-*.parquet"):
-        stale.unlink()
+        return ShardResult(**reused, resumed=True)
     try:
         table, quality = fit_agents(
             read_agents(ctx.ds / shard.path, shard.sha256, ctx.num_steps), ctx
@@ -311,13 +289,11 @@ def process_shard(shard: Shard, *, ctx: StageContext) -> ShardResult:
     except Exception as exc:  # one bad shard must not stop the stage
         log.debug("fitting %s failed:\n%s", shard.path, traceback.format_exc())
         return _rejected(shard, key, ctx, f"internal error: {type(exc).__name__}: {exc}")
-    files = []
-    for rec in write_parts(table, out_dir, shard.prefix, ctx.max_rows_per_file):
-        rel = Path(rec["path"]).relative_to(ctx.staging).as_posix()
-        files.append({**rec, "path": rel, "split": shard.split})
+    files = write_table_parts(
+        ctx.staging, TABLE, shard.split, table, shard.prefix, ctx.max_rows_per_file
+    )
     result = ShardResult(shard.name, key, files, quality, [])
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(marker, {k: v for k, v in result.__dict__.items() if k != "resumed"})
+    write_marker(ctx.staging, shard.name, result)
     return result
 
 
@@ -346,8 +322,7 @@ def infer_actions(
     """
     cfg = cfg or InverseDynamicsConfig()
     ds = Path(ds)
-    if engine not in ENGINES:
-        raise RequestError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    check_engine(engine)
     if workers < 1:
         raise RequestError(f"workers must be at least 1, not {workers}")
     if not ds.is_dir():
@@ -365,7 +340,7 @@ def infer_actions(
     results = _run_shards(ctx, shards, workers, engine, on_progress)
     summary = _summary(results, ctx, len(shards))
     manifest = with_actions(manifest, results, cfg, cfg_hash, inputs, summary)
-    _publish(ds, ctx.staging, manifest)
+    publish_table(ctx.ds, TABLE, manifest)
     rows = manifest["tables"][TABLE]["rows"]
     return ActionsReport(str(ds), False, summary, rows, sum(r.resumed for r in results))
 
@@ -388,10 +363,7 @@ def _run_shards(
         on_progress(0, len(shards))
     job = partial(process_shard, ctx=ctx)
     results = map_shards(job, shards, workers=workers, engine=engine, on_done=_done)
-    listed = {f["path"] for r in results for f in r.files}
-    for path in (ctx.staging / TABLE).rglob("*.parquet"):
-        if path.relative_to(ctx.staging).as_posix() not in listed:
-            path.unlink()  # left by an earlier shard plan
+    remove_unlisted_parts(ctx.staging, (TABLE,), [f for r in results for f in r.files])
     return results
 
 
@@ -402,45 +374,27 @@ def _context(
     cfg_hash: str,
     inputs: dict[str, Any],
 ) -> StageContext:
-    ingest = manifest["stages"]["ingest"]
+    ingest = IngestInfo.from_manifest(manifest)
     ds = ds.resolve()
+    stamp = {"config_hash": cfg_hash, "inputs": inputs}
     return StageContext(
         ds=ds,
-        staging=_prepare_staging(ds, cfg_hash, inputs),
+        staging=prepare_staging(table_staging(ds, TABLE), stamp),
         cfg=cfg,
         cfg_hash=cfg_hash,
-        ingest_hash=str(ingest["config_hash"]),
-        dt_s=1.0 / float(ingest["config"]["rate_hz"]),
-        num_steps=int(ingest["config"]["num_steps"]),
-        max_rows_per_file=int(ingest["config"]["max_rows_per_file"]),
+        ingest_hash=ingest.config_hash,
+        dt_s=ingest.dt_s,
+        num_steps=ingest.num_steps,
+        max_rows_per_file=ingest.max_rows_per_file,
     )
-
-
-def _prepare_staging(ds: Path, cfg_hash: str, inputs: dict[str, Any]) -> Path:
-    """``DS/.actions.partial``, kept for resume when an earlier run had this config and inputs."""
-    staging = ds / STAGING
-    stamp = {"config_hash": cfg_hash, "inputs": inputs}
-    stamp_path = staging / "_staging.json"
-    if staging.exists():
-        if stamp_path.is_file() and json.loads(stamp_path.read_text()) == stamp:
-            log.info("resuming the interrupted infer-actions run in %s", staging)
-        else:
-            shutil.rmtree(staging)
-    staging.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(stamp_path, stamp)
-    return staging
 
 
 def _up_to_date(ds: Path, manifest: dict[str, Any], cfg_hash: str, inputs: dict[str, Any]) -> bool:
     """Same config, same agents files, no rejects last time, and every listed file present."""
-    stage = manifest.get("stages", {}).get(STAGE, {})
-    entry = manifest.get("tables", {}).get(TABLE)
     summary = manifest.get("quality", {}).get(TABLE)
-    if entry is None or summary is None or summary.get("rejects"):
+    if summary is None or summary.get("rejects"):
         return False
-    if stage.get("config_hash") != cfg_hash or stage.get("inputs") != inputs:
-        return False
-    return all((ds / f["path"]).is_file() for f in entry["files"])
+    return up_to_date(ds, manifest, STAGE, {"config_hash": cfg_hash, "inputs": inputs}, (TABLE,))
 
 
 def _summary(results: list[ShardResult], ctx: StageContext, n_shards: int) -> dict[str, Any]:
@@ -460,32 +414,11 @@ def with_actions(
 ) -> dict[str, Any]:
     """A copy of ``manifest`` with the actions table, the stage and its quality block (no
     timestamps: the same inputs and config give the same bytes)."""
-    files = [
-        {k: f[k] for k in ("path", "split", "rows", "bytes", "sha256")}
-        for r in results
-        for f in r.files
-    ]
+    files = [f for r in results for f in r.files]
     splits = list(manifest.get("splits", {})) or sorted({f["split"] for f in files})
-    out = json.loads(json.dumps(manifest))
-    out["tables"][TABLE] = {
-        "stage": STAGE,
-        "schema_version": schema_version(ACTIONS_SCHEMA),
-        "schema": schema_text(ACTIONS_SCHEMA),
-        "rows": {s: sum(f["rows"] for f in files if f["split"] == s) for s in splits},
-        "files": files,
-    }
+    table = table_entry(STAGE, ACTIONS_SCHEMA, files, splits)
     stage = {"config": to_dict(cfg), "config_hash": cfg_hash, "inputs": inputs}
-    out["stages"][STAGE] = stage
-    out.setdefault("quality", {})[TABLE] = summary
-    return out
-
-
-def _publish(ds: Path, staging: Path, manifest: dict[str, Any]) -> None:
-    """Move ``staging/actions`` to ``DS/actions`` (old one aside first), rewrite the manifest,
-    then remove the old table and the staging folder."""
-    (staging / TABLE).mkdir(parents=True, exist_ok=True)
-    publish_dir(staging / TABLE, ds / TABLE, lambda: write_json_atomic(ds / MANIFEST, manifest))
-    shutil.rmtree(staging, ignore_errors=True)
+    return with_stage(manifest, STAGE, stage, tables={TABLE: table}, quality={TABLE: summary})
 
 
 __all__ = [

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bcsac.dynamics import BicycleParams
 from bcsac.errors import ConfigError
 
 
@@ -35,15 +36,15 @@ class SimConfig:
     """The route polyline is resampled to this spacing."""
     agent_slots: int = 0
     """Pad the other-agent slots to at least this many (0: as the dataset has them)."""
-    wheelbase_fraction: float = 0.6
+    wheelbase_fraction: float = BicycleParams.wheelbase_fraction
     """Wheelbase as a fraction of the ego box length (as in inverse dynamics)."""
-    rear_fraction: float = 0.5
+    rear_fraction: float = BicycleParams.rear_fraction
     """Rear axle to box centre, as a fraction of the wheelbase."""
-    max_steer_rad: float = 0.6
+    max_steer_rad: float = BicycleParams.max_steer_rad
     """Actions are clipped to this tire angle magnitude."""
-    min_accel_mps2: float = -8.0
+    min_accel_mps2: float = BicycleParams.min_accel_mps2
     """Actions are clipped to this braking."""
-    max_accel_mps2: float = 4.0
+    max_accel_mps2: float = BicycleParams.max_accel_mps2
     """Actions are clipped to this acceleration."""
     agents: str = "log"
     """How the other agents move: ``log`` replays their log exactly (non-reactive, the paper's

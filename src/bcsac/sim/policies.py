@@ -22,7 +22,7 @@ from typing import Protocol
 
 import torch
 
-from bcsac.dynamics import IdmParams, idm_accel, step_torch
+from bcsac.dynamics import BicycleParams, IdmParams, idm_accel, step_torch
 from bcsac.errors import RequestError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import action_bounds, route_position
@@ -135,9 +135,9 @@ class IdmPolicy:
 
     name: str = "idm"
     needs_observation: bool = False
-    wheelbase_fraction: float = 0.6
+    wheelbase_fraction: float = BicycleParams.wheelbase_fraction
     """As the simulator's bicycle."""
-    rear_fraction: float = 0.5
+    rear_fraction: float = BicycleParams.rear_fraction
     """As the simulator's bicycle."""
     lookahead_s: float = 1.0
     """Pure-pursuit look-ahead time; the distance is clamped to [min, max]_lookahead_m."""
@@ -222,15 +222,15 @@ class TrackerPolicy:
 
     name: str = "tracker"
     needs_observation: bool = False
-    wheelbase_fraction: float = 0.6
+    wheelbase_fraction: float = BicycleParams.wheelbase_fraction
     """As the simulator's bicycle (``SimConfig.wheelbase_fraction``)."""
-    rear_fraction: float = 0.5
+    rear_fraction: float = BicycleParams.rear_fraction
     """As the simulator's bicycle (``SimConfig.rear_fraction``)."""
-    max_steer_rad: float = 0.6
+    max_steer_rad: float = BicycleParams.max_steer_rad
     """Steer bound, as ``SimConfig.max_steer_rad``."""
-    min_accel_mps2: float = -8.0
+    min_accel_mps2: float = BicycleParams.min_accel_mps2
     """Braking bound, as ``SimConfig.min_accel_mps2``."""
-    max_accel_mps2: float = 4.0
+    max_accel_mps2: float = BicycleParams.max_accel_mps2
     """Acceleration bound, as ``SimConfig.max_accel_mps2``."""
     steer_gain: float = 1.0
     """Weight of the pure-pursuit steering difference (1: full pure pursuit on the deviation)."""

@@ -26,6 +26,7 @@ from matplotlib.collections import LineCollection, PathCollection, PolyCollectio
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from bcsac.datasets.io import write_atomic
 from bcsac.dynamics import corners
 from bcsac.errors import RequestError
 from bcsac.schema import AgentType, MapFeatureType
@@ -371,10 +372,7 @@ def animate(
 
 def write_png(fig: Figure, path: Path | str) -> Path:
     """Save ``fig`` as a PNG."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", bbox_inches="tight")
-    return path
+    return write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
 
 
 def write_gif(animation: Animation, path: Path | str) -> Path:

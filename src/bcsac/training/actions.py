@@ -21,14 +21,12 @@ from dataclasses import dataclass
 
 import torch
 
+from bcsac.dynamics import ACTION_DIM
 from bcsac.errors import ConfigError
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import action_bounds
 
 __all__ = ["ACTION_DIM", "ActionGrid", "to_env", "to_unit"]
-
-ACTION_DIM = 2
-"""(steer, accel)."""
 
 
 def _scales(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,19 +15,16 @@ previous checkpoint intact.
 
 from __future__ import annotations
 
-import io
 import json
-import os
-import uuid
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from bcsac.config import from_mapping
-from bcsac.datasets.io import write_json_atomic
+from bcsac.datasets.io import write_atomic, write_json_atomic
 from bcsac.errors import DataError, NotFoundError
-from bcsac.sim.config import ObservationConfig, SimConfig
+from bcsac.sim.config import ObservationConfig
 from bcsac.training.config import TrainConfig
 from bcsac.training.networks import Actor, BCNet
 from bcsac.training.policy import NetworkPolicy
@@ -82,12 +79,7 @@ def run_config(info: dict[str, Any]) -> TrainConfig:
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 def save_checkpoint(run: Path, step: int, state: dict[str, Any], keep: int = 3) -> Path:
@@ -145,7 +137,7 @@ def load_policy(
     return NetworkPolicy(
         net,
         name=cfg.algo,
-        sim_cfg=SimConfig(),
+        sim_cfg=cfg.sim,
         deterministic=deterministic,
         seed=cfg.seed,
         bc_action=cfg.bc_action,

@@ -14,7 +14,7 @@ from typing import Any
 from bcsac.config import from_mapping
 from bcsac.errors import ConfigError
 from bcsac.runner import ENGINES
-from bcsac.sim.config import ObservationConfig
+from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 
 ALGOS = ("bc-sac", "sac", "bc")
 TRAIN_BUCKETS = ("all", "top1", "top10", "top50")
@@ -197,8 +197,14 @@ class TrainConfig:
     """The networks; the default encoder is small (d_model 32, 8 latents) so a laptop CPU trains
     it."""
     observation: ObservationConfig = field(default_factory=ObservationConfig)
-    """What the policy sees (a nested ``[train.observation]`` table); recorded in the run, and
-    ``bcsac evaluate`` drives the policy with the same."""
+    """What the policy sees (the ``[observation]`` table, or a nested ``[train.observation]``
+    one); recorded in the run, and ``bcsac evaluate`` drives the policy with the same."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The simulator the rollouts, the demonstrations and ``bcsac evaluate`` run (the ``[sim]``
+    table, or ``[train.sim]``; e.g. ``--set sim.agents=idm`` trains among reactive agents)."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """The reward of the rollouts and demonstrations (the ``[reward]`` table, or
+    ``[train.reward]``; e.g. ``--set reward.collision_weight=1.5``)."""
     bc_action: str = "mean"
     """How the BC policy drives from its 217-class softmax: mean (the probability-weighted
     average of the bins' actions), argmax (the most likely bin) or sample (a bin drawn from the
@@ -210,12 +216,10 @@ class TrainConfig:
     executed actions), and 0.5 measured worse (docs/results.md)."""
 
     def __post_init__(self) -> None:
-        net: Any = self.network
-        if isinstance(net, dict):  # a nested TOML table
-            object.__setattr__(self, "network", from_mapping(NetworkConfig, net))
-        obs: Any = self.observation
-        if isinstance(obs, dict):
-            object.__setattr__(self, "observation", from_mapping(ObservationConfig, obs))
+        for name, cls in _NESTED:
+            value: Any = getattr(self, name)
+            if isinstance(value, dict):  # a nested TOML table
+                object.__setattr__(self, name, from_mapping(cls, value))
         if self.bc_action not in ("mean", "argmax", "sample"):
             raise ConfigError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
         if self.keep_checkpoints < 0:
@@ -265,3 +269,12 @@ class TrainConfig:
         noise = (self.demo_noise_steer_rad, self.demo_noise_accel_mps2)
         if min(*noise, self.demo_noise_correlation_steps) < 0:
             raise ConfigError("demo noise scales and demo_noise_correlation_steps must be >= 0")
+
+
+_NESTED: tuple[tuple[str, type], ...] = (
+    ("network", NetworkConfig),
+    ("observation", ObservationConfig),
+    ("sim", SimConfig),
+    ("reward", RewardConfig),
+)
+"""The fields of :class:`TrainConfig` that are configs themselves (a mapping becomes one)."""

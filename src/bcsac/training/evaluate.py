@@ -43,7 +43,7 @@ import json
 import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +56,7 @@ from bcsac.datasets.io import read_manifest, write_json_atomic
 from bcsac.device import check_device, cpu_threads
 from bcsac.errors import DataError, NotFoundError, RequestError
 from bcsac.sim.build import iter_scene_batches
-from bcsac.sim.config import ObservationConfig, SimConfig
+from bcsac.sim.config import AGENT_MODES, ObservationConfig, SimConfig
 from bcsac.sim.env import action_bounds
 from bcsac.sim.metrics import EpisodeMetrics, summarize
 from bcsac.sim.observations import Observation
@@ -291,7 +291,8 @@ class _Episodes:
 def eval_file(agents: str = "log") -> str:
     """The file name of an evaluation with the other agents moving as ``agents`` (a
     ``SimConfig.agents`` value): :data:`EVAL_FILE` for ``log``, ``eval-{agents}.json`` else."""
-    SimConfig(agents=agents)  # ValueError for an unknown mode
+    if agents not in AGENT_MODES:
+        raise RequestError(f"unknown agents mode {agents!r}: use {' or '.join(AGENT_MODES)}")
     return EVAL_FILE if agents == "log" else f"eval-{agents}.json"
 
 
@@ -326,17 +327,20 @@ def evaluate(
     device: str = "cpu",
     batch_size: int = 256,
     on_progress: ProgressFn | None = None,
-    agents: str = "log",
+    agents: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate the latest checkpoint of ``run`` on the slices ``on`` of ``split`` of ``ds``
-    (default: the run's dataset) with the other agents moving as ``agents`` (``log`` or
-    ``idm``), write ``RUN/`` :func:`eval_file` (module docstring) and return it.
+    (default: the run's dataset) in the simulator the run trained with (its ``sim`` config),
+    the other agents moving as ``agents`` (``log`` or ``idm``; default: as in training), write
+    ``RUN/`` :func:`eval_file` (module docstring) and return it.
 
     ``on_progress(done_segments, total_segments)`` is called after each batch."""
     run = Path(run)
-    out = eval_file(agents)
     info = read_run(run)
     cfg = run_config(info)
+    sim_cfg = replace(cfg.sim, agents=agents) if agents is not None else cfg.sim
+    agents = sim_cfg.agents
+    out = eval_file(agents)
     ds = Path(ds if ds is not None else info["dataset"])
     if not ds.exists():
         raise NotFoundError(f"dataset {ds} does not exist")
@@ -348,7 +352,7 @@ def evaluate(
     checkpoint = latest_checkpoint(run)
     if checkpoint is None:
         raise NotFoundError(f"{run} has no checkpoint yet; train it first (bcsac train)")
-    episodes = _Episodes(SimConfig(agents=agents), cfg.observation)
+    episodes = _Episodes(sim_cfg, cfg.observation)
     with cpu_threads(device):
         policy = load_policy(run, device, checkpoint=checkpoint)
         _simulate(ds, split, union, policy, episodes, device, batch_size, on_progress)

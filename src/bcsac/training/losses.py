@@ -23,7 +23,6 @@ if TYPE_CHECKING:
     from bcsac.training.networks import Actor, TwinCritic
 
 __all__ = [
-    "TARGET_ENTROPY",
     "TransitionBatch",
     "actor_loss",
     "alpha_loss",
@@ -34,9 +33,6 @@ __all__ = [
     "sac_step_losses",
     "soft_q_target",
 ]
-
-TARGET_ENTROPY = -2.0
-"""Default SAC target entropy: minus the action dimension."""
 
 
 class TransitionBatch(Protocol):
@@ -107,7 +103,7 @@ def actor_loss(
 
 
 def alpha_loss(
-    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float = TARGET_ENTROPY
+    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
 ) -> torch.Tensor:
     """-mean(log_alpha (log pi + target_entropy)) with log pi (N,) detached: gradient descent on
     this raises alpha while the entropy -log pi is below the target."""

@@ -27,7 +27,6 @@ interval is narrower than one over independent segments would be). Written to ``
 from __future__ import annotations
 
 import logging
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from bcsac.datasets.io import write_json_atomic
+from bcsac.datasets.io import write_atomic, write_json_atomic
 from bcsac.errors import DataError, RequestError
 from bcsac.sim.metrics import wilson_interval
 from bcsac.training.checkpoint import read_run, run_config
@@ -281,9 +280,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def _save(fig: Figure, path: Path) -> None:
     """Write ``fig`` as a PNG through a temporary name."""
     FigureCanvasAgg(fig)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp.png")
-    fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
-    tmp.replace(path)
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=100, bbox_inches="tight"))
 
 
 def failure_figure(rows: list[dict[str, Any]]) -> Figure:

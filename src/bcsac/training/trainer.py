@@ -35,7 +35,7 @@ from bcsac.config import config_hash, to_dict
 from bcsac.datasets.io import read_manifest
 from bcsac.device import check_device, cpu_threads
 from bcsac.errors import AlreadyExistsError, DataError, NotFoundError, RequestError
-from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
+from bcsac.sim.config import ObservationConfig
 from bcsac.sim.selection import bucket_members, split_segment_ids
 from bcsac.training.checkpoint import (
     latest_checkpoint,
@@ -142,8 +142,8 @@ def _specs(
             segment_ids=tuple(ids),
             num_envs=cfg.envs_per_worker,
             seed=cfg.seed * 1000 + 17 * salt + w,
-            sim_cfg=SimConfig(),
-            reward_cfg=RewardConfig(),
+            sim_cfg=cfg.sim,
+            reward_cfg=cfg.reward,
             obs_cfg=obs_cfg,
             net_cfg=cfg.network,
         )
@@ -163,7 +163,15 @@ def _fill_demos(
         correlation_steps=cfg.demo_noise_correlation_steps,
     )
     demo = DemoWorker(
-        ds, "train", ids, batch_segments=64, obs_cfg=obs_cfg, seed=cfg.seed, noise=noise
+        ds,
+        "train",
+        ids,
+        batch_segments=64,
+        sim_cfg=cfg.sim,
+        reward_cfg=cfg.reward,
+        obs_cfg=obs_cfg,
+        seed=cfg.seed,
+        noise=noise,
     )
     buffer = ReplayBuffer(cfg.demo_capacity, obs_cfg, seed=cfg.seed + 2, store_next_obs=False)
     wanted = min(cfg.demo_capacity, cfg.demo_passes * demo.transitions_per_epoch)
