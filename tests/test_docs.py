@@ -9,6 +9,7 @@ import pytest
 
 from bcsac.ingest.formats import write_mcap
 from bcsac.ingest.pipeline import ingest
+from tests.conftest import AV2_DIR
 from tests.logs import make_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,11 +55,13 @@ def test_python_blocks_run(
 ) -> None:
     blocks = _blocks(doc)
     assert blocks, f"{doc} has no python examples"
-    # formats.md reads ../shared relative to the repository; the dataset docs read DS / ds;
+    # formats.md reads AV2_SCENARIO, the real sample when present; the dataset docs read DS / ds;
     # simulator.md and training.md read DS, the shared synthetic simulator dataset (road edges,
     # lights, actions), from a folder of their own where they write pictures and runs
     if doc == "docs/formats.md":
-        monkeypatch.chdir(ROOT)
+        if AV2_DIR.is_dir():
+            (tmp_path / "AV2_SCENARIO").symlink_to(AV2_DIR, target_is_directory=True)
+        monkeypatch.chdir(tmp_path)
     elif doc in ("docs/simulator.md", "docs/training.md"):
         (tmp_path / "DS").symlink_to(request.getfixturevalue("sim_ds"), target_is_directory=True)
         monkeypatch.chdir(tmp_path)

@@ -17,7 +17,7 @@ from bcsac.errors import (
     RequestError,
     UserError,
 )
-from bcsac.sim.build import load_scenes
+from bcsac.sim.load import load_scenes
 from bcsac.sim.selection import bucket_members, check_segments, select_segments
 from bcsac.training.config import TrainConfig
 from bcsac.training.replay import ReplayBuffer

@@ -363,7 +363,7 @@ def test_render_with_reactive_agents_draws_them(
     sim_ds: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from bcsac.sim import render
-    from bcsac.sim.build import load_scenes
+    from bcsac.sim.load import load_scenes
 
     drawn = []
     figure = render.figure

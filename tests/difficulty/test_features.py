@@ -11,15 +11,13 @@ import pytest
 
 from bcsac.datasets import load_segments
 from bcsac.difficulty.config import DifficultyConfig
+from bcsac.difficulty.feature_io import iter_logged_scenes, scenes_from_arrays, segment_features
 from bcsac.difficulty.features import (
     FEATURE_NAMES,
     FEATURES,
     LoggedScenes,
     aligned_box_gap_m,
     compute_features,
-    iter_logged_scenes,
-    scenes_from_arrays,
-    segment_features,
     thin_route,
     time_to_collision_s,
 )

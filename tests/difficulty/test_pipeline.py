@@ -17,7 +17,8 @@ from bcsac.datasets.inspect import validate_dataset
 from bcsac.difficulty import pipeline as stages
 from bcsac.difficulty.config import DifficultyConfig
 from bcsac.difficulty.evaluate import roc_auc
-from bcsac.difficulty.features import FEATURE_NAMES, segment_features, segment_keys
+from bcsac.difficulty.feature_io import segment_features, segment_keys
+from bcsac.difficulty.features import FEATURE_NAMES
 from bcsac.difficulty.labels import label_array
 from bcsac.difficulty.model import load_model, save_model, validation_mask
 from bcsac.ingest.config import IngestConfig

@@ -11,7 +11,7 @@ import pytest
 
 from bcsac.datasets.api import SegmentArrays
 from bcsac.schema import LightState, MapFeatureType
-from bcsac.sim.build import load_scenes
+from bcsac.sim.load import load_scenes
 from bcsac.sim.scene import Scene
 from tests.conftest import SIM_INGEST, SIM_SYNTH
 

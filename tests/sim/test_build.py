@@ -16,19 +16,12 @@ from bcsac.datasets import load_segments
 from bcsac.datasets.api import SegmentArrays
 from bcsac.errors import RequestError
 from bcsac.schema import MapFeatureType
-from bcsac.sim import build as build_module
-from bcsac.sim.build import (
-    build_scenes,
-    iter_scene_batches,
-    load_scenes,
-    point_segment_distance,
-    read_ego_actions,
-    resample_route,
-    segment_box_distance,
-    select_segments,
-)
+from bcsac.sim import spatial as spatial_module
+from bcsac.sim.build import build_scenes, resample_route, select_segments
 from bcsac.sim.config import ObservationConfig, SimConfig
+from bcsac.sim.load import iter_scene_batches, load_scenes, read_ego_actions
 from bcsac.sim.scene import Scene
+from bcsac.sim.spatial import point_segment_distance, segment_box_distance
 from tests.sim.conftest import TINY_ORIGIN, TINY_ROUTES, TINY_STEPS, tiny_arrays
 
 SMALL_OBS = ObservationConfig(num_road_points=8)
@@ -306,7 +299,7 @@ def test_road_cells_on_a_synthetic_map(train_scene: Scene) -> None:
 def test_index_chunks_do_not_change_the_result(
     train_scene: Scene, sim_ds: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(build_module, "CHUNK_PAIRS", 5000)  # many chunks, some within a segment
+    monkeypatch.setattr(spatial_module, "CHUNK_PAIRS", 5000)  # many chunks, some within a segment
     chunked = load_scenes(sim_ds, "train")
     assert torch.equal(chunked.edge_cells, train_scene.edge_cells)
     assert torch.equal(chunked.road_cells, train_scene.road_cells)

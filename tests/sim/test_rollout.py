@@ -14,9 +14,9 @@ from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.pipeline import ingest
 from bcsac.inverse_dynamics.pipeline import infer_actions
 from bcsac.schema import LightState
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import Simulator, route_position
+from bcsac.sim.load import load_scenes
 from bcsac.sim.policies import POLICIES, ConstVelPolicy, ExpertPolicy, IdmPolicy, make_policy
 from bcsac.sim.rollout import log_episode, run_episodes, simulate_split
 from bcsac.sim.scene import Scene

@@ -12,9 +12,9 @@ import torch
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.pipeline import ingest
 from bcsac.inverse_dynamics.pipeline import infer_actions
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import Simulator, evaluate_pose
+from bcsac.sim.load import load_scenes
 from bcsac.sim.policies import (
     ConstVelPolicy,
     ExpertPolicy,

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import Simulator
+from bcsac.sim.load import load_scenes
 from bcsac.training.actions import ActionGrid, to_env, to_unit
 
 

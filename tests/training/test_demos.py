@@ -12,9 +12,9 @@ import torch
 
 from bcsac.device import cpu_threads
 from bcsac.errors import RequestError
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
+from bcsac.sim.load import load_scenes
 from bcsac.sim.policies import ExpertPolicy, TrackerPolicy
 from bcsac.sim.rollout import run_episodes
 from bcsac.sim.scene import Scene

@@ -18,8 +18,8 @@ from bcsac.config import to_dict
 from bcsac.device import cpu_threads
 from bcsac.difficulty.pipeline import STAGE_SCORE, bucket, publish_table
 from bcsac.schema import DIFFICULTY_SCHEMA
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import ObservationConfig, SimConfig
+from bcsac.sim.load import load_scenes
 from bcsac.sim.metrics import summarize, wilson_interval
 from bcsac.sim.rollout import log_episode, simulate_split
 from bcsac.sim.selection import bucket_members, split_segment_ids

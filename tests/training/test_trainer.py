@@ -17,8 +17,8 @@ import torch
 from typer.testing import CliRunner
 
 from bcsac.cli import app
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import RewardConfig, SimConfig
+from bcsac.sim.load import load_scenes
 from bcsac.training.checkpoint import latest_checkpoint, load_checkpoint, load_policy, read_run
 from bcsac.training.config import EncoderConfig, NetworkConfig, TrainConfig
 from bcsac.training.demos import DemoWorker, demo_transitions

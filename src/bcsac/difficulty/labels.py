@@ -21,8 +21,8 @@ import pyarrow.parquet as pq
 from bcsac.difficulty.config import DifficultyConfig
 from bcsac.errors import DataError, NotFoundError
 from bcsac.schema import LABELS_SCHEMA
-from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import SimConfig
+from bcsac.sim.load import iter_scene_batches
 from bcsac.sim.policies import make_policy
 from bcsac.sim.rollout import run_episodes, split_size
 

@@ -52,7 +52,8 @@ from bcsac.difficulty.buckets import (
 )
 from bcsac.difficulty.config import DifficultyConfig, feature_config
 from bcsac.difficulty.evaluate import binary_metrics
-from bcsac.difficulty.features import FEATURE_NAMES, segment_features, shard_jobs
+from bcsac.difficulty.feature_io import segment_features, shard_jobs
+from bcsac.difficulty.features import FEATURE_NAMES
 from bcsac.difficulty.labels import import_labels, label_array, label_segments, merge_labels
 from bcsac.difficulty.model import load_model, model_format, save_model, train_model
 from bcsac.difficulty.score import check_feature_names, score_segments

@@ -157,7 +157,7 @@ def render_segment(
     """Simulate one segment under ``policy`` and draw it: a PNG (one figure) or a GIF (a frame
     every ``every`` steps), chosen by the suffix of ``out``. The split is found when not given."""
     from bcsac.sim import render
-    from bcsac.sim.build import load_scenes
+    from bcsac.sim.load import load_scenes
 
     out = Path(out)
     if out.suffix.lower() not in IMAGE_SUFFIXES:

@@ -11,9 +11,9 @@ from typing import Any
 import torch
 
 from bcsac.datasets.io import read_manifest
-from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator, evaluate_pose, route_position, route_table
+from bcsac.sim.load import iter_scene_batches
 from bcsac.sim.metrics import (
     EpisodeMetrics,
     StepMetrics,

@@ -27,9 +27,10 @@ from typing import Any
 import torch
 
 from bcsac.errors import RequestError
-from bcsac.sim.build import build_scenes, read_split, select_segments
+from bcsac.sim.build import build_scenes, select_segments
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
+from bcsac.sim.load import read_split
 from bcsac.sim.metrics import progress_ratio
 from bcsac.sim.observations import Observation
 from bcsac.sim.rollout import expert_progress_m

@@ -31,9 +31,10 @@ import pyarrow.compute as pc
 import torch
 
 from bcsac.errors import ConfigError, DataError, RequestError
-from bcsac.sim.build import build_scenes, read_split, select_segments
+from bcsac.sim.build import build_scenes, select_segments
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
 from bcsac.sim.env import Simulator
+from bcsac.sim.load import read_split
 from bcsac.sim.observations import Observation
 from bcsac.sim.policies import TrackerPolicy
 from bcsac.sim.scene import Scene

@@ -55,9 +55,9 @@ import torch
 from bcsac.datasets.io import read_manifest, write_json_atomic
 from bcsac.device import check_device, cpu_threads
 from bcsac.errors import DataError, NotFoundError, RequestError
-from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import AGENT_MODES, ObservationConfig, SimConfig
 from bcsac.sim.env import action_bounds
+from bcsac.sim.load import iter_scene_batches
 from bcsac.sim.metrics import EpisodeMetrics, summarize
 from bcsac.sim.observations import Observation
 from bcsac.sim.policies import Policy
