@@ -31,7 +31,7 @@ import torch
 
 from bcsac.datasets.io import read_manifest, write_json_atomic
 from bcsac.difficulty.config import DifficultyConfig
-from bcsac.difficulty.features import segment_features
+from bcsac.difficulty.feature_io import segment_features
 from bcsac.difficulty.model import load_model
 from bcsac.difficulty.pipeline import MODEL_PATH, label, score, train
 from bcsac.difficulty.score import score_segments

@@ -38,7 +38,7 @@ from bcsac.config import replace_from
 from bcsac.datasets.io import read_manifest
 from bcsac.difficulty import pipeline as stages
 from bcsac.difficulty.config import DifficultyConfig
-from bcsac.difficulty.features import segment_features
+from bcsac.difficulty.feature_io import segment_features
 from bcsac.difficulty.model import load_model
 from bcsac.difficulty.score import score_segments
 from bcsac.ingest.config import IngestConfig

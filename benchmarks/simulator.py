@@ -31,9 +31,9 @@ import torch
 from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.pipeline import ingest
 from bcsac.inverse_dynamics.pipeline import infer_actions
-from bcsac.sim.build import load_scenes
 from bcsac.sim.config import SimConfig
 from bcsac.sim.env import Simulator
+from bcsac.sim.load import load_scenes
 from bcsac.sim.policies import ExpertPolicy
 from bcsac.sim.scene import Scene
 from bcsac.synth import SynthConfig

@@ -25,9 +25,9 @@ import numpy as np
 import torch
 
 from bcsac.schema import AgentType
-from bcsac.sim.build import iter_scene_batches
 from bcsac.sim.config import ObservationConfig, SimConfig
 from bcsac.sim.env import route_position
+from bcsac.sim.load import iter_scene_batches
 from bcsac.sim.metrics import wilson_interval
 from bcsac.sim.observations import AGENT_FEATURES, NUM_AGENT_TYPES, Observation, ego_layout
 from bcsac.sim.rollout import run_episodes

@@ -50,7 +50,7 @@ AgentsOpt = Annotated[
         ),
     ),
 ]
-"""``--agents``: :class:`SimConfig`'s ``agents`` field (also used by ``bcsac evaluate``)."""
+"""``--agents``: :class:`SimConfig`'s ``agents`` field."""
 ThreadsOpt = Annotated[
     int | None,
     typer.Option("--threads", help="torch CPU threads (default 1 unless OMP_NUM_THREADS)."),

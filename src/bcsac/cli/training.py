@@ -25,7 +25,6 @@ from bcsac.cli.common import (
     resolve_config,
     run_with_progress,
 )
-from bcsac.cli.sim import AgentsOpt
 from bcsac.training.config import TrainConfig
 
 TrainConfigOpt = Annotated[Path | None, config_option("train")]
@@ -126,7 +125,14 @@ def evaluate_cmd(
         Path | None, typer.Option("--ds", help="Evaluate on another dataset (default: the run's).")
     ] = None,
     device: DeviceOpt = "auto",
-    agents: AgentsOpt = None,
+    agents: Annotated[
+        str | None,
+        typer.Option(
+            "--agents",
+            help="How the other agents move: log (replay their log, the paper's setting) or idm "
+            "(react to the ego). Default: as the run trained (its sim.agents, usually log).",
+        ),
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Drive a trained policy over the test slices: failure, collision, off-road, progress.
