@@ -200,3 +200,64 @@ def test_the_same_log_twice_is_kept_once(tmp_path: Path) -> None:
         seg = load_segments(tmp_path / f"ds{cfg.shard_target_bytes}", "train")
         assert seg.segment_id.tolist() == sorted(set(seg.segment_id.tolist()))
         assert seg.num_segments == 2 and seg.valid[:, 0].all()
+
+
+def test_bad_observations_of_other_agents_are_dropped_and_counted(tmp_path: Path) -> None:
+    """A NaN heading or a repeated timestamp in another agent's track costs that observation,
+    not the log: the log is ingested, the agent is invalid there (or filled from its
+    neighbours), and the manifest counts what was dropped. The ego's own are still rejects."""
+    base = make_log(log_id="noisy", vehicle_id="veh-3")
+    t = base.tracks
+    agent_rows = np.flatnonzero(t.track_index == 2)
+    heading = t.heading_rad.copy()
+    heading[agent_rows[[5, 9, 40]]] = np.nan
+    noisy = _with_tracks(base, heading_rad=heading)
+    noisy = _select_obs(noisy, np.r_[np.arange(t.n_obs), agent_rows[[12, 12, 30]]])
+    (tmp_path / "in").mkdir()
+    write_parquet([noisy], tmp_path / "in" / "noisy")
+    report = ingest(tmp_path / "in", tmp_path / "ds")
+    assert report.manifest["rejects"] == []
+    dropped = report.manifest["quality"]["ingest"]["dropped_observations"]
+    assert dropped == {"nonfinite": 3, "duplicate": 3, "logs": 1}
+    clean = ingest_clean_reference(tmp_path, base)
+    assert _segments_of(tmp_path / "ds") == _segments_of(clean)
+    none = read_manifest(clean)["quality"]["ingest"]["dropped_observations"]
+    assert none == {"nonfinite": 0, "duplicate": 0, "logs": 0}
+    assert validate_dataset(tmp_path / "ds") == []
+
+
+def ingest_clean_reference(tmp_path: Path, log: RawLog) -> Path:
+    (tmp_path / "clean_in").mkdir()
+    write_parquet([log], tmp_path / "clean_in" / "clean")
+    ingest(tmp_path / "clean_in", tmp_path / "clean_ds")
+    return tmp_path / "clean_ds"
+
+
+def _segments_of(ds: Path) -> list[str]:
+    return sorted(pl.read_parquet(ds / "segments" / "**" / "*.parquet")["segment_id"].to_list())
+
+
+def test_reasons_name_tracks_as_plain_text() -> None:
+    from bcsac.ingest.errors import RejectedInput
+    from bcsac.ingest.validate import validate_raw_log
+
+    log = make_log()
+    x = log.tracks.x_m.copy()
+    x[0] = np.inf  # the ego's first observation
+    with pytest.raises(RejectedInput) as err:
+        validate_raw_log(_with_tracks(log, x_m=x), IngestConfig())
+    assert "ego track 'ego'" in err.value.reason and "np.str_" not in err.value.reason
+
+
+def test_a_repeated_observation_keeps_the_first() -> None:
+    from bcsac.ingest.validate import validate_raw_log
+
+    log = make_log(n_agents=1)
+    t = log.tracks
+    row = int(np.flatnonzero(t.track_index == 1)[4])
+    doubled = _select_obs(log, np.r_[np.arange(t.n_obs), row])
+    x = doubled.tracks.x_m.copy()
+    x[-1] += 100.0  # the repeat disagrees with the first
+    cleaned, counts = validate_raw_log(_with_tracks(doubled, x_m=x), IngestConfig())
+    assert counts == {"nonfinite": 0, "duplicate": 1}
+    np.testing.assert_array_equal(cleaned.tracks.x_m, t.x_m)

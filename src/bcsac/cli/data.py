@@ -128,6 +128,7 @@ def ingest(
         "segments": {s: v["segments"] for s, v in m["splits"].items()},
         "logs_read": m.get("logs_read", 0),
         "rejects": m.get("rejects", []),
+        "dropped_observations": m.get("quality", {}).get("ingest", {}).get("dropped_observations"),
     }
     print_json_or(as_json, summary, lambda: tables.print_ingest_summary(summary))
     if strict and summary["rejects"]:

@@ -22,6 +22,10 @@ def print_ingest_summary(summary: dict[str, Any]) -> None:
         table.add_row(split, str(n))
     table.add_row("logs read", str(summary["logs_read"]))
     table.add_row("rejected inputs", str(len(summary["rejects"])))
+    dropped = summary.get("dropped_observations") or {}
+    if dropped.get("logs"):
+        kinds = ", ".join(f"{dropped[k]} {k}" for k in dropped if k != "logs" and dropped[k])
+        table.add_row("other agents' observations dropped", f"{kinds} ({dropped['logs']} logs)")
     out_console.print(table)
     print_rejects(summary["rejects"])
 

@@ -52,7 +52,7 @@ from bcsac.ingest.config import IngestConfig
 from bcsac.ingest.errors import Reject, RejectedInput
 from bcsac.ingest.formats import InputUnit, discover, read_unit
 from bcsac.ingest.tables import segment_log
-from bcsac.ingest.validate import validate_raw_log
+from bcsac.ingest.validate import DROP_KEYS, validate_raw_log
 from bcsac.runner import map_shards
 from bcsac.schema import INGEST_TABLES
 
@@ -85,6 +85,9 @@ class ShardResult:
     logs: int
     log_ids: dict[str, str] = field(default_factory=dict)
     """log_id -> input path of every log that produced segments."""
+    dropped: dict[str, int] = field(default_factory=dict)
+    """Other-agent observations dropped as missing (:data:`~bcsac.ingest.validate.DROP_KEYS`),
+    and ``logs``: how many logs lost any."""
     resumed: bool = False
 
 
@@ -133,12 +136,13 @@ def _rel(path: str | Path, root: Path) -> str:
 
 
 def _segment_unit(
-    unit: InputUnit, root: Path, cfg: IngestConfig, seen: dict[str, str]
+    unit: InputUnit, root: Path, cfg: IngestConfig, seen: dict[str, str], dropped: dict[str, int]
 ) -> tuple[list[tuple[str, dict[str, pa.Table]]], list[dict[str, str]], int]:
     """Read, validate and segment one unit -> ([(split, tables)], rejects, logs read).
 
     ``seen`` maps the log ids already segmented in this shard to their input; a log id seen
-    before is rejected (and added to ``seen`` when segmented).
+    before is rejected (and added to ``seen`` when segmented). ``dropped`` adds up the
+    other-agent observations validation drops (:func:`_count_dropped`).
     """
     rel = _rel(unit.paths[0], root)
     try:
@@ -152,11 +156,11 @@ def _segment_unit(
     for raw in raws:
         where = f"{rel}#{raw.log_id}" if len(raws) > 1 else rel
         if raw.log_id in seen:
-            reason = f"duplicate log_id {raw.log_id!r}: also in {seen[raw.log_id]}"
+            reason = f"duplicate log_id {str(raw.log_id)!r}: also in {seen[raw.log_id]}"
             rejects.append({"path": where, "reason": reason})
             continue
         try:
-            validate_raw_log(raw, cfg)
+            raw, drops = validate_raw_log(raw, cfg)
             segs = segment_log(raw, cfg)
         except RejectedInput as exc:
             rejects.append({"path": where, "reason": exc.reason})
@@ -172,8 +176,22 @@ def _segment_unit(
             rejects.append({"path": where, "reason": reason})
             continue
         seen[raw.log_id] = where
+        _count_dropped(dropped, drops, where)
         out.append((segs.split, segs.tables))
     return out, rejects, len(raws)
+
+
+def _count_dropped(total: dict[str, int], drops: dict[str, int], where: str) -> None:
+    """Add one log's dropped observations to ``total`` (and ``logs``), with a warning."""
+    if not any(drops.values()):
+        return
+    log.warning(
+        "%s: dropped %s observation(s) of other agents as missing",
+        where,
+        ", ".join(f"{n} {kind}" for kind, n in drops.items() if n),
+    )
+    for kind, n in {**drops, "logs": 1}.items():
+        total[kind] = total.get(kind, 0) + n
 
 
 def process_shard(
@@ -191,8 +209,9 @@ def process_shard(
     rejects: list[dict[str, str]] = []
     n_logs = 0
     seen: dict[str, str] = {}
+    dropped: dict[str, int] = {}
     for unit in shard.units:
-        parts, unit_rejects, n = _segment_unit(unit, root, cfg, seen)
+        parts, unit_rejects, n = _segment_unit(unit, root, cfg, seen, dropped)
         rejects += unit_rejects
         n_logs += n
         for split, tables in parts:
@@ -209,7 +228,7 @@ def process_shard(
         for u in shard.units
         for p in u.paths
     ]
-    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs, seen)
+    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs, seen, dropped)
     write_marker(staging, f"{shard.index:05d}", result)
     return result
 
@@ -321,7 +340,7 @@ def _drop_repeated_logs(staging: Path, results: list[ShardResult]) -> list[Shard
                 rec = write_part_file(table.filter(keep), path)
                 files.append({**f, **rec, "path": f["path"]})
         rejects = r.rejects + [
-            {"path": where, "reason": f"duplicate log_id {lid!r}: also in {first[lid]}"}
+            {"path": where, "reason": f"duplicate log_id {str(lid)!r}: also in {first[lid]}"}
             for lid, where in repeated.items()
         ]
         logs = {k: v for k, v in r.log_ids.items() if k not in repeated}
@@ -384,4 +403,11 @@ def build_manifest(
         "sources": sorted((src for r in results for src in r.sources), key=lambda s: s["path"]),
         "discovery_rejects": found_rejects,
         "rejects": sorted(rejects, key=lambda r: r["path"]),
+        "quality": {"ingest": {"dropped_observations": _dropped_total(results)}},
     }
+
+
+def _dropped_total(results: list[ShardResult]) -> dict[str, int]:
+    """Other-agent observations dropped as missing, by kind, and the logs that lost any."""
+    keys = (*DROP_KEYS, "logs")
+    return {k: sum(r.dropped.get(k, 0) for r in results) for k in keys}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from bcsac.ingest.config import IngestConfig
@@ -9,12 +11,19 @@ from bcsac.ingest.errors import RejectedInput
 from bcsac.ingest.resample import grid_offsets_ns, sorted_by_track_time
 from bcsac.schema import RawLog
 
+DROP_KEYS = ("nonfinite", "duplicate")
+"""The kinds of other-agent observations :func:`validate_raw_log` drops (and counts)."""
 
-def validate_raw_log(log: RawLog, cfg: IngestConfig) -> None:
-    """Raise :class:`RejectedInput` with a reason a user can act on, or return quietly.
 
-    Checks: exactly one ego track; finite positions and headings; no track observed twice at one
-    timestamp; an ego log at least one segment long.
+def validate_raw_log(log: RawLog, cfg: IngestConfig) -> tuple[RawLog, dict[str, int]]:
+    """``log`` without its bad other-agent observations, and how many of each kind were dropped
+    (:data:`DROP_KEYS`); :class:`RejectedInput` with a reason a user can act on when the log
+    cannot be used.
+
+    Checks: exactly one ego track; finite ego positions and headings; no ego timestamp twice;
+    an ego log at least one segment long. An observation of another track with a NaN or infinite
+    position or heading, or at a timestamp its track already has (the first is kept), is a
+    missing observation: dropped, not a reason to lose the log.
     """
     tracks = log.tracks
     n_ego = int(np.count_nonzero(tracks.is_ego))
@@ -22,8 +31,23 @@ def validate_raw_log(log: RawLog, cfg: IngestConfig) -> None:
         raise RejectedInput("log has no ego track (the logging vehicle)")
     if n_ego > 1:
         raise RejectedInput(f"log has {n_ego} ego tracks; exactly one is allowed")
-    _check_finite(log)
-    _check_duplicates(log)
+    ego_obs = tracks.is_ego[tracks.track_index]
+    nonfinite = ~(
+        np.isfinite(tracks.x_m) & np.isfinite(tracks.y_m) & np.isfinite(tracks.heading_rad)
+    )
+    _reject_bad_ego(log, nonfinite & ego_obs, "NaN or infinite position/heading")
+    duplicate = _repeated(tracks.track_index, tracks.time_ns, ~nonfinite)
+    _reject_bad_ego(log, duplicate & ego_obs, "duplicate timestamps")
+    drop = nonfinite | duplicate
+    counts = {"nonfinite": int(nonfinite.sum()), "duplicate": int(duplicate.sum())}
+    if drop.any():
+        log = _keep_observations(log, ~drop)
+    _check_length(log, cfg)
+    return log, counts
+
+
+def _check_length(log: RawLog, cfg: IngestConfig) -> None:
+    tracks = log.tracks
     ego = tracks.is_ego[tracks.track_index]
     ego_time = tracks.time_ns[ego]
     span_ns = int(ego_time.max()) - int(ego_time.min()) if ego_time.size else 0
@@ -34,29 +58,36 @@ def validate_raw_log(log: RawLog, cfg: IngestConfig) -> None:
         )
 
 
-def _check_finite(log: RawLog) -> None:
-    t = log.tracks
-    bad = ~(np.isfinite(t.x_m) & np.isfinite(t.y_m) & np.isfinite(t.heading_rad))
+def _reject_bad_ego(log: RawLog, bad: np.ndarray, what: str) -> None:
+    """RejectedInput naming the first bad ego observation, when there is one."""
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
-        track = t.track_id[t.track_index[first]]
         raise RejectedInput(
-            f"NaN or infinite position/heading in {int(bad.sum())} observation(s), "
-            f"first in track {track!r} at t={int(t.time_ns[first])} ns"
+            f"{what} in {int(bad.sum())} observation(s) of the ego track "
+            f"{str(log.tracks.track_id[log.tracks.track_index[first]])!r}, "
+            f"first at t={int(log.tracks.time_ns[first])} ns"
         )
 
 
-def _check_duplicates(log: RawLog) -> None:
+def _repeated(track: np.ndarray, time_ns: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """(N,) bool: observations (of those in ``among``) whose (track, time) an earlier one
+    (in input order) already has."""
+    out = np.zeros(track.shape[0], bool)
+    rows = np.flatnonzero(among)
+    if sorted_by_track_time(track[rows], time_ns[rows]):
+        return out  # strictly increasing times within every track: nothing repeats
+    order = rows[np.lexsort((rows, time_ns[rows], track[rows]))]
+    same = (track[order][1:] == track[order][:-1]) & (time_ns[order][1:] == time_ns[order][:-1])
+    out[order[1:][same]] = True
+    return out
+
+
+def _keep_observations(log: RawLog, keep: np.ndarray) -> RawLog:
+    """``log`` with only the observations ``keep`` (N,) of its tracks."""
     t = log.tracks
-    if sorted_by_track_time(t.track_index, t.time_ns):
-        return  # strictly increasing times within every track: no duplicates
-    order = np.lexsort((t.time_ns, t.track_index))
-    track = t.track_index[order]
-    time = t.time_ns[order]
-    dup = (track[1:] == track[:-1]) & (time[1:] == time[:-1])
-    if dup.any():
-        first = int(np.flatnonzero(dup)[0])
-        raise RejectedInput(
-            f"duplicate timestamps: {int(dup.sum())} observation(s) repeat a (track, time), "
-            f"first track {t.track_id[track[first]]!r} at t={int(time[first])} ns"
-        )
+    per_obs = {f: getattr(t, f)[keep] for f in t.__dataclass_fields__ if f not in _PER_TRACK}
+    return dataclasses.replace(log, tracks=dataclasses.replace(t, **per_obs))
+
+
+_PER_TRACK = ("track_id", "track_type", "is_ego", "length_m", "width_m", "size_default")
+"""The per-track fields of :class:`~bcsac.schema.RawTracks` (the rest are per observation)."""
