@@ -59,6 +59,17 @@ def test_ingest_strict_exits_1_on_rejects(logs_dir: Path, tmp_path: Path) -> Non
     assert "junk.bin" in result.output
 
 
+def test_a_folder_without_a_readable_log_exits_1_and_is_not_valid(tmp_path: Path) -> None:
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "notes.txt").write_text("not a log\n")
+    result = runner.invoke(app, ["ingest", str(tmp_path / "in"), "--out", str(tmp_path / "ds")])
+    assert result.exit_code == 1
+    assert "no readable log" in result.output and "1 input(s) rejected" in result.output
+    checked = runner.invoke(app, ["validate", str(tmp_path / "ds"), "--json"])
+    assert checked.exit_code == 1
+    assert any("no segments" in p for p in json.loads(checked.stdout)["problems"])
+
+
 def test_ingest_set_override_and_bad_field(logs_dir: Path, tmp_path: Path) -> None:
     ok = runner.invoke(
         app, ["ingest", str(logs_dir), "-o", str(tmp_path / "a"), "--set", "max_agents=2"]

@@ -131,6 +131,13 @@ def ingest(
         "dropped_observations": m.get("quality", {}).get("ingest", {}).get("dropped_observations"),
     }
     print_json_or(as_json, summary, lambda: tables.print_ingest_summary(summary))
+    if not any(summary["segments"].values()):
+        rejected = len(summary["rejects"])
+        console.print(
+            f"[red]error:[/red] no readable log under {logs}: no segments "
+            f"({summary['logs_read']} log(s) read, {rejected} input(s) rejected)"
+        )
+        raise typer.Exit(1)
     if strict and summary["rejects"]:
         raise typer.Exit(1)
 

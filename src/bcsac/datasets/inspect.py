@@ -215,11 +215,14 @@ def _check_content(ds: Path, manifest: dict[str, Any]) -> list[str]:
 
 
 def validate_dataset(ds: Path | str) -> list[str]:
-    """Every problem found (empty when sound): schemas, checksums, NaNs, split leakage, and for
-    the actions table list lengths, bounds and segment ids."""
+    """Every problem found (empty when sound): no segments at all, schemas, checksums, NaNs,
+    split leakage, and for the actions table list lengths, bounds and segment ids."""
     ds = Path(ds)
     manifest = read_manifest(ds)
     problems = _check_files(ds, manifest)
+    if not any(s.get("segments", 0) for s in manifest.get("splits", {}).values()):
+        rejected = len(manifest.get("rejects", []))
+        problems.append(f"the dataset has no segments ({rejected} rejected input(s): bcsac info)")
     if not problems:
         problems += _check_content(ds, manifest)
     return problems
