@@ -6,6 +6,9 @@ Formats (details and examples in ``docs/formats.md``):
 * ``bcsac-parquet``: bcsac's own long Parquet layout, ``NAME.{tracks,map,lights}.parquet``;
 * ``av2``: Argoverse 2 motion forecasting, ``scenario_<id>.parquet`` + its map archive JSON.
 
+:mod:`.tfrecord` is the TFRecord framing the coming ``womd`` reader (Waymo Open Motion Dataset
+scenarios) will read through; it is not a format of its own.
+
 :func:`discover` finds and groups input files, :func:`read_unit` decodes one unit. Readers only
 reject what is specific to a format; content checks (NaN, duplicates, missing ego, length) are the
 ingest pipeline's.
