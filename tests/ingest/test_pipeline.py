@@ -261,3 +261,19 @@ def test_a_repeated_observation_keeps_the_first() -> None:
     cleaned, counts = validate_raw_log(_with_tracks(doubled, x_m=x), IngestConfig())
     assert counts == {"nonfinite": 0, "duplicate": 1}
     np.testing.assert_array_equal(cleaned.tracks.x_m, t.x_m)
+
+
+def test_a_log_in_microseconds_is_named_as_such() -> None:
+    from bcsac.ingest.errors import RejectedInput
+    from bcsac.ingest.validate import validate_raw_log
+
+    log = make_log(duration_s=25.0)
+    t = log.tracks
+    in_us = t.time_ns[0] + (t.time_ns - t.time_ns[0]) // 1000  # a writer that forgot the unit
+    with pytest.raises(RejectedInput, match="look like microseconds") as err:
+        validate_raw_log(_with_tracks(log, time_ns=in_us), IngestConfig())
+    assert "multiply them by 1,000" in err.value.reason
+    short = make_log(duration_s=5.0)  # simply too short: no unit hint
+    with pytest.raises(RejectedInput, match="s long") as err:
+        validate_raw_log(short, IngestConfig())
+    assert "look like" not in err.value.reason

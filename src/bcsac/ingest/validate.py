@@ -55,7 +55,29 @@ def _check_length(log: RawLog, cfg: IngestConfig) -> None:
     if grid_offsets_ns(span_ns, cfg.rate_hz).shape[0] < cfg.num_steps:
         raise RejectedInput(
             f"log is {span_s:.2f} s long; a segment needs {cfg.duration_s:.2f} s of ego states"
+            + _unit_hint(ego_time, cfg.duration_s)
         )
+
+
+_TIME_UNITS = (("microseconds", 1_000), ("milliseconds", 1_000_000), ("seconds", 1_000_000_000))
+"""Units a source may have written where bcsac expects nanoseconds, with their factor."""
+
+
+def _unit_hint(ego_time_ns: np.ndarray, needed_s: float) -> str:
+    """A note for a log whose ego samples come faster than any sensor (over 1 kHz) but would be
+    1-1000 Hz, and long enough, had its timestamps been in another unit."""
+    steps = np.diff(np.sort(ego_time_ns))
+    step_ns = float(np.median(steps[steps > 0])) if (steps > 0).any() else 0.0
+    span_ns = float(ego_time_ns.max() - ego_time_ns.min()) if ego_time_ns.size else 0.0
+    if not 0 < step_ns < 1e6:
+        return ""
+    for unit, factor in _TIME_UNITS:
+        if 1e6 <= step_ns * factor <= 1e9 and span_ns * factor >= needed_s * 1e9:
+            return (
+                f" (its timestamps look like {unit}, {step_ns:g} apart: bcsac reads nanoseconds "
+                f"since the Unix epoch, so multiply them by {factor:,} when writing the log)"
+            )
+    return ""
 
 
 def _reject_bad_ego(log: RawLog, bad: np.ndarray, what: str) -> None:
