@@ -219,6 +219,7 @@ def test_bad_observations_of_other_agents_are_dropped_and_counted(tmp_path: Path
     assert report.manifest["rejects"] == []
     dropped = report.manifest["quality"]["ingest"]["dropped_observations"]
     assert dropped == {"nonfinite": 3, "duplicate": 3, "logs": 1}
+    assert report.manifest["quality"]["ingest"]["logs_without_road_edges"] == 0
     clean = ingest_clean_reference(tmp_path, base)
     assert _segments_of(tmp_path / "ds") == _segments_of(clean)
     none = read_manifest(clean)["quality"]["ingest"]["dropped_observations"]
@@ -277,3 +278,22 @@ def test_a_log_in_microseconds_is_named_as_such() -> None:
     with pytest.raises(RejectedInput, match="s long") as err:
         validate_raw_log(short, IngestConfig())
     assert "look like" not in err.value.reason
+
+
+def test_a_map_without_road_edges_is_flagged(tmp_path: Path) -> None:
+    """Such a log is still ingested (inverse dynamics needs no map), but counted and named:
+    the simulator could not tell on-road from off-road on it."""
+    from bcsac.schema import RawMap
+
+    (tmp_path / "in").mkdir()
+    write_parquet([make_log(log_id="mapless")], tmp_path / "in" / "mapless")
+    lanes_only = make_log(log_id="lanes", vehicle_id="veh-9")
+    m = lanes_only.map
+    keep = m.offsets[2]  # the two lanes, not the road edge
+    lanes = RawMap(m.feature_id[:2], m.feature_type[:2], m.offsets[:3], m.points_xy[:keep],
+                   m.successor_offsets[:3], m.successor_ids)  # fmt: skip
+    write_parquet([dataclasses.replace(lanes_only, map=lanes)], tmp_path / "in" / "lanes")
+    (tmp_path / "in" / "mapless.map.parquet").unlink()
+    report = ingest(tmp_path / "in", tmp_path / "ds")
+    assert report.manifest["rejects"] == []
+    assert report.manifest["quality"]["ingest"]["logs_without_road_edges"] == 2

@@ -129,6 +129,9 @@ def ingest(
         "logs_read": m.get("logs_read", 0),
         "rejects": m.get("rejects", []),
         "dropped_observations": m.get("quality", {}).get("ingest", {}).get("dropped_observations"),
+        "logs_without_road_edges": m.get("quality", {})
+        .get("ingest", {})
+        .get("logs_without_road_edges", 0),
     }
     print_json_or(as_json, summary, lambda: tables.print_ingest_summary(summary))
     if not any(summary["segments"].values()):

@@ -26,6 +26,8 @@ def print_ingest_summary(summary: dict[str, Any]) -> None:
     if dropped.get("logs"):
         kinds = ", ".join(f"{dropped[k]} {k}" for k in dropped if k != "logs" and dropped[k])
         table.add_row("other agents' observations dropped", f"{kinds} ({dropped['logs']} logs)")
+    if summary.get("logs_without_road_edges"):
+        table.add_row("logs without road edges", str(summary["logs_without_road_edges"]))
     out_console.print(table)
     print_rejects(summary["rejects"])
 

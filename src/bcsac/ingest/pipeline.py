@@ -54,7 +54,7 @@ from bcsac.ingest.formats import InputUnit, discover, read_unit
 from bcsac.ingest.tables import segment_log
 from bcsac.ingest.validate import DROP_KEYS, validate_raw_log
 from bcsac.runner import map_shards
-from bcsac.schema import INGEST_TABLES
+from bcsac.schema import INGEST_TABLES, MapFeatureType, RawLog
 
 log = logging.getLogger(__name__)
 SPLITS = ("train", "test")
@@ -87,7 +87,7 @@ class ShardResult:
     """log_id -> input path of every log that produced segments."""
     dropped: dict[str, int] = field(default_factory=dict)
     """Other-agent observations dropped as missing (:data:`~bcsac.ingest.validate.DROP_KEYS`),
-    and ``logs``: how many logs lost any."""
+    ``logs``: how many logs lost any, and ``no_road_edges``: logs whose map has no road edge."""
     resumed: bool = False
 
 
@@ -177,6 +177,7 @@ def _segment_unit(
             continue
         seen[raw.log_id] = where
         _count_dropped(dropped, drops, where)
+        _flag_without_road_edges(dropped, raw, where)
         out.append((segs.split, segs.tables))
     return out, rejects, len(raws)
 
@@ -192,6 +193,19 @@ def _count_dropped(total: dict[str, int], drops: dict[str, int], where: str) -> 
     )
     for kind, n in {**drops, "logs": 1}.items():
         total[kind] = total.get(kind, 0) + n
+
+
+def _flag_without_road_edges(total: dict[str, int], raw: RawLog, where: str) -> None:
+    """Count (and warn about) a log whose map has no road edge: the simulator cannot tell
+    on-road from off-road there, so every policy would read off-road."""
+    if (raw.map.feature_type == MapFeatureType.ROAD_EDGE).any():
+        return
+    log.warning(
+        "%s: the map has no road edges (ROAD_EDGE); off-road cannot be judged on this log "
+        "(docs/formats.md: what a reader returns)",
+        where,
+    )
+    total["no_road_edges"] = total.get("no_road_edges", 0) + 1
 
 
 def process_shard(
@@ -403,11 +417,13 @@ def build_manifest(
         "sources": sorted((src for r in results for src in r.sources), key=lambda s: s["path"]),
         "discovery_rejects": found_rejects,
         "rejects": sorted(rejects, key=lambda r: r["path"]),
-        "quality": {"ingest": {"dropped_observations": _dropped_total(results)}},
+        "quality": {"ingest": _ingest_quality(results)},
     }
 
 
-def _dropped_total(results: list[ShardResult]) -> dict[str, int]:
-    """Other-agent observations dropped as missing, by kind, and the logs that lost any."""
-    keys = (*DROP_KEYS, "logs")
-    return {k: sum(r.dropped.get(k, 0) for r in results) for k in keys}
+def _ingest_quality(results: list[ShardResult]) -> dict[str, Any]:
+    """The manifest's ``quality.ingest``: other-agent observations dropped as missing, by kind,
+    and the logs that lost any; the logs whose map has no road edge."""
+    total = {k: sum(r.dropped.get(k, 0) for r in results) for k in (*DROP_KEYS, "logs")}
+    no_edges = sum(r.dropped.get("no_road_edges", 0) for r in results)
+    return {"dropped_observations": total, "logs_without_road_edges": no_edges}
