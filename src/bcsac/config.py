@@ -72,13 +72,13 @@ def _field(cls: type, name: str) -> dataclasses.Field[Any]:
 
 def _coerce(cls: type, name: str, value: Any) -> Any:
     current_default = _default(_field(cls, name))
-    if dataclasses.is_dataclass(current_default) and isinstance(value, dict):
-        return from_mapping(type(current_default), value)  # a nested table
     if isinstance(current_default, bool) and isinstance(value, str):
         return _parse_bool(name, value)
     if isinstance(value, str) and not isinstance(current_default, str):
         with contextlib.suppress(ValueError, SyntaxError):
             value = ast.literal_eval(value)
+    if dataclasses.is_dataclass(current_default) and isinstance(value, dict):
+        return from_mapping(type(current_default), value)  # a nested table, or --set f={...}
     if isinstance(current_default, float) and isinstance(value, int):
         value = float(value)
     if isinstance(current_default, tuple) and isinstance(value, list):

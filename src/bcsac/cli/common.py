@@ -1,9 +1,9 @@
-"""What every command shares: the consoles, the common options, config resolution, progress bars.
+"""What every command shares: the consoles, the common options, config flags, progress bars.
 
-Config precedence, for every command that takes ``--config``: the config class's defaults, then
-the TOML table, then ``--set`` overrides, then the flags the user gave (a flag left out changes
-nothing). Flags that set a config field therefore default to None here; their help names the
-field and its default.
+Config precedence, for every command that takes ``--config`` (:func:`bcsac.config.resolve`):
+the config class's defaults, then the TOML table, then ``--set`` overrides, then the flags the
+user gave (a flag left out changes nothing). Flags that set a config field therefore default to
+None here; their help names the field and its default.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Callable
-from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -61,20 +60,6 @@ def fields_epilog(cls: type) -> str:
         else:
             lines.append(f"{f.name} = {f.default!r}: {docs.get(f.name, '')}\n\n")
     return "".join(lines).replace("[", "\\[")  # rich markup would eat [table] names
-
-
-def resolve_config(
-    cls: type,
-    cfg_file: Path | None,
-    table: str,
-    overrides: list[str] | None,
-    flags: dict[str, Any] | None = None,
-) -> Any:
-    """``cls`` from defaults < TOML ``[table]`` < ``--set`` < given ``flags`` (None: not given).
-
-    A bad field or value raises :class:`bcsac.errors.ConfigError`, which the app turns into
-    exit 2 with the message."""
-    return config.resolve(cls, cfg_file, table, overrides, flags)
 
 
 def progress_bar(*extra: Any) -> Progress:

@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from bcsac import config
 from bcsac.cli import tables
 from bcsac.cli.app import app
 from bcsac.cli.common import (
@@ -21,7 +22,6 @@ from bcsac.cli.common import (
     out_console,
     print_json_or,
     progress_bar,
-    resolve_config,
     run_with_progress,
 )
 from bcsac.ingest.config import IngestConfig
@@ -69,7 +69,7 @@ def synth(
 
     flags = {"num_logs": logs, "minutes": minutes, "seed": seed, "rate_hz": rate_hz}
     flags["hazard_rate_per_min"] = hazards
-    cfg = resolve_config(SynthConfig, cfg_file, "synth", overrides, flags)
+    cfg = config.resolve(SynthConfig, cfg_file, "synth", overrides, flags)
     with progress_bar() as progress:
         task = progress.add_task("synth", total=cfg.num_logs)
         files = write_corpus(
@@ -107,7 +107,7 @@ def ingest(
 
     if not logs.exists():
         raise fail(f"{logs} does not exist")
-    cfg = resolve_config(IngestConfig, cfg_file, "ingest", overrides)
+    cfg = config.resolve(IngestConfig, cfg_file, "ingest", overrides)
     report = run_with_progress(
         "ingest",
         lambda on_progress: run_ingest(
@@ -176,7 +176,7 @@ def infer_actions(
     from bcsac.inverse_dynamics.pipeline import infer_actions as run_infer
 
     flags = {"mode": mode, "agents": agents}
-    cfg = resolve_config(InverseDynamicsConfig, cfg_file, "infer_actions", overrides, flags)
+    cfg = config.resolve(InverseDynamicsConfig, cfg_file, "infer_actions", overrides, flags)
     report = run_with_progress(
         "infer-actions",
         lambda on_progress: run_infer(

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
+from bcsac import config
 from bcsac.cli import tables
 from bcsac.cli.app import app
 from bcsac.cli.common import (
@@ -19,7 +20,6 @@ from bcsac.cli.common import (
     fail,
     fields_epilog,
     print_json_or,
-    resolve_config,
     run_with_progress,
 )
 from bcsac.difficulty.config import DifficultyConfig
@@ -43,7 +43,7 @@ DifficultyWorkersOpt = Annotated[
 def _difficulty_config(
     cfg_file: Path | None, overrides: list[str] | None, flags: dict[str, Any] | None = None
 ) -> Any:
-    return resolve_config(DifficultyConfig, cfg_file, "difficulty", overrides, flags)
+    return config.resolve(DifficultyConfig, cfg_file, "difficulty", overrides, flags)
 
 
 @difficulty_app.command("label", epilog=fields_epilog(DifficultyConfig))

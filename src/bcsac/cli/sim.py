@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from bcsac import config
 from bcsac.cli import tables
 from bcsac.cli.app import app
 from bcsac.cli.common import (
@@ -17,7 +18,6 @@ from bcsac.cli.common import (
     console,
     fields_epilog,
     print_json_or,
-    resolve_config,
     run_with_progress,
 )
 from bcsac.sim.config import SimConfig
@@ -83,7 +83,7 @@ def simulate(
     from bcsac.sim.pipeline import plan_simulation
     from bcsac.sim.pipeline import simulate as run_simulate
 
-    cfg = resolve_config(SimConfig, cfg_file, "sim", overrides, {"agents": agents})
+    cfg = config.resolve(SimConfig, cfg_file, "sim", overrides, {"agents": agents})
     ids = [s.strip() for s in segments.split(",") if s.strip()] if segments is not None else None
     plan = plan_simulation(
         ds,
@@ -126,7 +126,7 @@ def render(
     """
     from bcsac.sim.pipeline import render_segment
 
-    cfg = resolve_config(SimConfig, cfg_file, "sim", overrides, {"agents": agents})
+    cfg = config.resolve(SimConfig, cfg_file, "sim", overrides, {"agents": agents})
     report = render_segment(ds, segment_id, out, policy, split, every=every, cfg=cfg, device=device)
     e = report.episode
     outcome = f"failure at step {e['first_failure_step']}" if e["failure"] else "no failure"

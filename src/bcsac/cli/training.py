@@ -10,6 +10,7 @@ from typing import Annotated, Any
 import typer
 from rich.progress import Progress, TextColumn
 
+from bcsac import config
 from bcsac.cli import tables
 from bcsac.cli.app import app
 from bcsac.cli.common import (
@@ -22,7 +23,6 @@ from bcsac.cli.common import (
     out_console,
     print_json_or,
     progress_bar,
-    resolve_config,
     run_with_progress,
 )
 from bcsac.training.config import TrainConfig
@@ -107,7 +107,7 @@ def train_cmd(
 
     flags = {"algo": algo, "train_on": train_on, "steps": steps, "seed": seed}
     flags |= {"engine": engine, "num_workers": workers, "device": device}
-    cfg = resolve_config(TrainConfig, cfg_file, "train", overrides, flags)
+    cfg = config.resolve(TrainConfig, cfg_file, "train", overrides, flags)
     with progress_bar(TextColumn("{task.fields[info]}")) as progress:
         task = progress.add_task(f"train {cfg.algo}", total=cfg.steps, info="")
         info = train(ds, cfg, out, resume=resume, on_progress=_train_progress(progress, task))

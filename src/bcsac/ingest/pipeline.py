@@ -85,9 +85,10 @@ class ShardResult:
     logs: int
     log_ids: dict[str, str] = field(default_factory=dict)
     """log_id -> input path of every log that produced segments."""
-    dropped: dict[str, int] = field(default_factory=dict)
-    """Other-agent observations dropped as missing (:data:`~bcsac.ingest.validate.DROP_KEYS`),
-    ``logs``: how many logs lost any, and ``no_road_edges``: logs whose map has no road edge."""
+    notes: dict[str, int] = field(default_factory=dict)
+    """What validation counted: other-agent observations dropped as missing
+    (:data:`~bcsac.ingest.validate.DROP_KEYS`), ``logs``: how many logs lost any, and
+    ``no_road_edges``: logs whose map has no road edge."""
     resumed: bool = False
 
 
@@ -136,13 +137,13 @@ def _rel(path: str | Path, root: Path) -> str:
 
 
 def _segment_unit(
-    unit: InputUnit, root: Path, cfg: IngestConfig, seen: dict[str, str], dropped: dict[str, int]
+    unit: InputUnit, root: Path, cfg: IngestConfig, seen: dict[str, str], notes: dict[str, int]
 ) -> tuple[list[tuple[str, dict[str, pa.Table]]], list[dict[str, str]], int]:
     """Read, validate and segment one unit -> ([(split, tables)], rejects, logs read).
 
     ``seen`` maps the log ids already segmented in this shard to their input; a log id seen
-    before is rejected (and added to ``seen`` when segmented). ``dropped`` adds up the
-    other-agent observations validation drops (:func:`_count_dropped`).
+    before is rejected (and added to ``seen`` when segmented). ``notes`` adds up what validation
+    counts (:func:`_count_dropped`, :func:`_flag_without_road_edges`).
     """
     rel = _rel(unit.paths[0], root)
     try:
@@ -176,8 +177,8 @@ def _segment_unit(
             rejects.append({"path": where, "reason": reason})
             continue
         seen[raw.log_id] = where
-        _count_dropped(dropped, drops, where)
-        _flag_without_road_edges(dropped, raw, where)
+        _count_dropped(notes, drops, where)
+        _flag_without_road_edges(notes, raw, where)
         out.append((segs.split, segs.tables))
     return out, rejects, len(raws)
 
@@ -223,9 +224,9 @@ def process_shard(
     rejects: list[dict[str, str]] = []
     n_logs = 0
     seen: dict[str, str] = {}
-    dropped: dict[str, int] = {}
+    notes: dict[str, int] = {}
     for unit in shard.units:
-        parts, unit_rejects, n = _segment_unit(unit, root, cfg, seen, dropped)
+        parts, unit_rejects, n = _segment_unit(unit, root, cfg, seen, notes)
         rejects += unit_rejects
         n_logs += n
         for split, tables in parts:
@@ -242,7 +243,7 @@ def process_shard(
         for u in shard.units
         for p in u.paths
     ]
-    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs, seen, dropped)
+    result = ShardResult(shard.index, key, files, rejects, sources, counts, n_logs, seen, notes)
     write_marker(staging, f"{shard.index:05d}", result)
     return result
 
@@ -424,6 +425,6 @@ def build_manifest(
 def _ingest_quality(results: list[ShardResult]) -> dict[str, Any]:
     """The manifest's ``quality.ingest``: other-agent observations dropped as missing, by kind,
     and the logs that lost any; the logs whose map has no road edge."""
-    total = {k: sum(r.dropped.get(k, 0) for r in results) for k in (*DROP_KEYS, "logs")}
-    no_edges = sum(r.dropped.get("no_road_edges", 0) for r in results)
+    total = {k: sum(r.notes.get(k, 0) for r in results) for k in (*DROP_KEYS, "logs")}
+    no_edges = sum(r.notes.get("no_road_edges", 0) for r in results)
     return {"dropped_observations": total, "logs_without_road_edges": no_edges}

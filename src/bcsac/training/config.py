@@ -9,9 +9,7 @@ becomes a :class:`NetworkConfig` / :class:`EncoderConfig`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
-from bcsac.config import from_mapping
 from bcsac.errors import ConfigError
 from bcsac.runner import ENGINES
 from bcsac.sim.config import ObservationConfig, RewardConfig, SimConfig
@@ -68,9 +66,6 @@ class NetworkConfig:
     """The observation encoder (each network has its own copy of it)."""
 
     def __post_init__(self) -> None:
-        enc: Any = self.encoder
-        if isinstance(enc, dict):  # a nested TOML table
-            object.__setattr__(self, "encoder", from_mapping(EncoderConfig, enc))
         if isinstance(self.hidden_sizes, list):
             object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
         if any(h < 1 for h in self.hidden_sizes):
@@ -216,10 +211,6 @@ class TrainConfig:
     executed actions), and 0.5 measured worse (docs/results.md)."""
 
     def __post_init__(self) -> None:
-        for name, cls in _NESTED:
-            value: Any = getattr(self, name)
-            if isinstance(value, dict):  # a nested TOML table
-                object.__setattr__(self, name, from_mapping(cls, value))
         if self.bc_action not in ("mean", "argmax", "sample"):
             raise ConfigError(f"bc_action must be mean, argmax or sample, not {self.bc_action!r}")
         if self.keep_checkpoints < 0:
@@ -269,12 +260,3 @@ class TrainConfig:
         noise = (self.demo_noise_steer_rad, self.demo_noise_accel_mps2)
         if min(*noise, self.demo_noise_correlation_steps) < 0:
             raise ConfigError("demo noise scales and demo_noise_correlation_steps must be >= 0")
-
-
-_NESTED: tuple[tuple[str, type], ...] = (
-    ("network", NetworkConfig),
-    ("observation", ObservationConfig),
-    ("sim", SimConfig),
-    ("reward", RewardConfig),
-)
-"""The fields of :class:`TrainConfig` that are configs themselves (a mapping becomes one)."""
